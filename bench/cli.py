@@ -1,0 +1,107 @@
+"""Command line: ``python -m bench {geometry,datasets,list,run}``.
+
+Usage errors (:class:`bench.errors.BenchError`) print one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from bench.errors import BenchError
+
+DATA_ROOT = Path(os.environ.get("FIMIC_BENCH_DATA", "data"))
+RESULTS_ROOT = Path(os.environ.get("FIMIC_BENCH_RESULTS", "results"))
+
+
+def _geometry(args: argparse.Namespace) -> int:
+    from bench.geometry import FIMicGeometry
+
+    geometry = FIMicGeometry.from_csv(args.calibration) if args.calibration else FIMicGeometry.default()
+    geometry = geometry.binned(args.binning)
+    table = geometry.table()
+    print(f"px_per_um = {geometry.px_per_um:.6f} ({geometry.um_per_px:.4f} µm per px), "
+          f"sensor {geometry.sensor_shape[1]} × {geometry.sensor_shape[0]} px (W × H), "
+          f"EI {geometry.ei_size_px} px, binning {geometry.binning}")
+    print(table.to_string(index=False, float_format=lambda v: f"{v:9.4f}"))
+    if args.write:
+        geometry.to_csv(args.write)
+        print(f"wrote {args.write}")
+    return 0
+
+
+def _datasets(args: argparse.Namespace) -> int:
+    from bench import dataset_store
+
+    if args.datasets_command == "list":
+        return dataset_store.cli_list(root=args.root)
+    return dataset_store.cli_build(args.name, root=args.out, assignments=args.set or [], progress=not args.quiet)
+
+
+def _list(args: argparse.Namespace) -> int:
+    from bench import registry
+
+    return registry.cli_list()
+
+
+def _run(args: argparse.Namespace) -> int:
+    from bench import runner
+
+    return runner.cli_run(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench",
+        description="FIMic-Bench: classical tomography vs neural fields for volumetric MTV.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("geometry", help="print the FIMic view table (tilts, a, b)")
+    p.add_argument("--calibration", type=Path, help="calibration CSV (default: thesis Table 2.1)")
+    p.add_argument("--binning", type=int, default=1, help="pixel binning 1, 2, 4 or 8")
+    p.add_argument("--write", type=Path, help="also write the calibration CSV here")
+    p.set_defaults(func=_geometry)
+
+    p = sub.add_parser("datasets", help="build or list synthetic datasets")
+    dsub = p.add_subparsers(dest="datasets_command", required=True)
+    b = dsub.add_parser("build", help="build (or reuse) a dataset")
+    b.add_argument("name", help="dataset plug-in name, e.g. poiseuille or turbulent")
+    b.add_argument("--out", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    b.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dataset parameter")
+    b.add_argument("--quiet", action="store_true", help="no progress display")
+    ls = dsub.add_parser("list", help="list available dataset plug-ins and built entries")
+    ls.add_argument("--root", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    p.set_defaults(func=_datasets)
+
+    p = sub.add_parser("list", help="list every method, dataset and metric plug-in with its parameters")
+    p.set_defaults(func=_list)
+
+    p = sub.add_parser("run", help="run methods on datasets and store metrics")
+    p.add_argument("--methods", default=None, help="comma-separated method names (default: all)")
+    p.add_argument("--datasets", default="poiseuille,turbulent", help="comma-separated dataset names")
+    p.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    p.add_argument("--set", action="append", metavar="PLUGIN.KEY=VALUE",
+                   help="override a parameter, e.g. sart.iterations=20 or poiseuille.seed=3")
+    p.add_argument("--out", type=Path, default=RESULTS_ROOT, help=f"results folder (default {RESULTS_ROOT})")
+    p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    p.add_argument("--views", default=None, help="view subset, e.g. '9,10,11' or '1-6,9' (default: all 19)")
+    p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=_run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except BenchError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished work is stored; run the same command again to resume", file=sys.stderr)
+        return 130

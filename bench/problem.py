@@ -1,0 +1,115 @@
+"""What a reconstruction method receives (``Problem``) and returns (``Reconstruction``).
+
+Volumes are numpy arrays indexed ``[z, y, x]`` (C order), float32. World
+coordinates are in µm with the origin at the centre of the measurement box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from bench.errors import DatasetError
+from bench.geometry import FIMicGeometry
+
+# DESIGN.md §2: x, y ∈ [−768, 768] µm, z ∈ [−900, 900] µm (beamlet length = H).
+DEFAULT_BOUNDS_UM = ((-768.0, 768.0), (-768.0, 768.0), (-900.0, 900.0))
+
+
+@dataclass(frozen=True)
+class EvalGrid:
+    """A regular grid of voxel centres over a box; ``shape`` is (nz, ny, nx).
+
+    ``bounds_um`` is ((x0, x1), (y0, y1), (z0, z1)): the box edges, so voxel
+    i of an axis with n voxels has its centre at x0 + (i + ½)·(x1 − x0)/n.
+    """
+
+    shape: tuple[int, int, int]
+    bounds_um: tuple[tuple[float, float], ...] = DEFAULT_BOUNDS_UM
+
+    def axis_um(self, axis: str) -> np.ndarray:
+        """Voxel-centre coordinates along ``'x'``, ``'y'`` or ``'z'`` in µm."""
+        i = "xyz".index(axis)
+        n = self.shape[2 - i]
+        lo, hi = self.bounds_um[i]
+        return lo + (np.arange(n) + 0.5) * (hi - lo) / n
+
+    @property
+    def spacing_um(self) -> tuple[float, float, float]:
+        """Voxel pitch (dx, dy, dz) in µm."""
+        return tuple((hi - lo) / n for (lo, hi), n in zip(self.bounds_um, self.shape[::-1]))
+
+    def points_um(self) -> np.ndarray:
+        """All voxel centres as an array (nz, ny, nx, 3) of (x, y, z) in µm."""
+        z, y, x = np.meshgrid(self.axis_um("z"), self.axis_um("y"), self.axis_um("x"), indexing="ij")
+        return np.stack([x, y, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class Beamlet:
+    """A tagged line along z through (x_um, y_um) at t = 0, Gaussian FWHM ``fwhm_um``."""
+
+    x_um: float
+    y_um: float
+    fwhm_um: float = 90.0
+
+
+@dataclass
+class Problem:
+    """Everything a method needs to reconstruct one dataset.
+
+    ``images`` is (n_instants, n_views, h, w) float32, one elemental image per
+    view in ``geometry.view_numbers`` order, binned as ``geometry.binning``
+    says. ``ground_truth`` is (n_instants, nz, ny, nx) on ``eval_grid`` or None.
+    """
+
+    dataset: str
+    geometry: FIMicGeometry
+    images: np.ndarray
+    times_s: np.ndarray
+    eval_grid: EvalGrid
+    ground_truth: np.ndarray | None = None
+    beamlets: tuple[Beamlet, ...] = ()
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n_views = len(self.geometry.view_numbers)
+        if self.images.ndim != 4 or self.images.shape[1] != n_views:
+            raise DatasetError(
+                f"images have shape {self.images.shape}; expected (instants, {n_views} views, h, w)"
+            )
+        if len(self.times_s) != self.images.shape[0]:
+            raise DatasetError(f"{len(self.times_s)} instants in times_s but {self.images.shape[0]} in images")
+        if self.ground_truth is not None and self.ground_truth.shape != (len(self.times_s), *self.eval_grid.shape):
+            raise DatasetError(
+                f"ground truth has shape {self.ground_truth.shape}; expected "
+                f"({len(self.times_s)}, {self.eval_grid.shape}) on the eval grid"
+            )
+
+    @property
+    def n_instants(self) -> int:
+        return len(self.times_s)
+
+    @property
+    def dt_s(self) -> float:
+        """Time between the first two instants, s (0 for a single instant)."""
+        return float(self.times_s[1] - self.times_s[0]) if self.n_instants > 1 else 0.0
+
+
+@dataclass
+class Reconstruction:
+    """What a method returns: one volume per instant on the problem's eval grid.
+
+    ``history`` is a tidy table with at least the columns ``iteration``,
+    ``wall_s`` and ``instant``; methods add ``loss`` / ``residual`` and, when
+    ground truth exists, ``ssim`` / ``nrmse`` every few iterations.
+    """
+
+    volumes: np.ndarray
+    history: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=["iteration", "wall_s", "instant"]))
+    iterations: int = 0
+    device: str = "cpu"
+    info: dict[str, Any] = field(default_factory=dict)
