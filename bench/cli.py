@@ -52,6 +52,18 @@ def _run(args: argparse.Namespace) -> int:
     return runner.cli_run(args)
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from bench import sweep
+
+    return sweep.cli_sweep(args)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from bench import report
+
+    return report.cli_report(args.run, results_root=args.results, out=args.out)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m bench",
@@ -90,7 +102,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", default=None, help="view subset, e.g. '9,10,11' or '1-6,9' (default: all 19)")
     p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--report", action="store_true", help="write the HTML report of the run at the end")
     p.set_defaults(func=_run)
+
+    p = sub.add_parser("sweep", help="run a study file (studies/*.toml) as independent jobs")
+    p.add_argument("study", type=Path, help="study file, e.g. studies/views.toml")
+    p.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    p.add_argument("--executor", choices=("local", "ray"), default="local")
+    p.add_argument("--workers", type=int, default=1, help="parallel jobs (local processes or Ray tasks)")
+    p.add_argument("--address", default=None, help="Ray cluster address host:port (default: start a local one)")
+    p.add_argument("--cpus-per-job", type=float, default=1.0, help="CPUs each Ray task declares")
+    p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
+    p.add_argument("--out", type=Path, default=RESULTS_ROOT, help=f"results folder (default {RESULTS_ROOT})")
+    p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--report", action="store_true", help="write the HTML report of the sweep at the end")
+    p.set_defaults(func=_sweep)
+
+    p = sub.add_parser("report", help="write the self-contained HTML report of a run or sweep")
+    p.add_argument("run", nargs="?", default="latest", help="run id (a folder of --results) or 'latest'")
+    p.add_argument("--results", type=Path, default=RESULTS_ROOT, help=f"results folder (default {RESULTS_ROOT})")
+    p.add_argument("--out", type=Path, default=None, help="HTML file to write (default reports/<run-id>/index.html)")
+    p.set_defaults(func=_report)
     return parser
 
 

@@ -65,6 +65,9 @@ class Metric(Plugin):
 
     needs_ground_truth: ClassVar[bool] = True
 
+    def __init__(self, params: Any | None = None) -> None:
+        self.params = params if params is not None else self.make_params()
+
     def compute(
         self, volume: np.ndarray, truth: np.ndarray, problem: Problem, instant: int
     ) -> dict[str, float]:

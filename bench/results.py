@@ -1,0 +1,206 @@
+"""The results store of one run: ``results/<run-id>/``.
+
+Layout::
+
+    run.json                    schema version and the run's inputs
+    parts/<job-key>.parquet     the rows of one finished (method, dataset) job
+    artifacts/<job-key>/        volumes.npz (≤ 64³ float16 recon and truth),
+                                history.parquet, profiles.parquet, error.txt
+    results.parquet             every part concatenated: one row per
+                                (method, params, dataset, instant)
+
+Every file is written to a temporary name in its folder and moved into place
+with :func:`os.replace`, so a reader sees a whole file or none, and a run
+killed at any moment leaves only complete parts. A job's part is written
+after its artifacts: a part file means the job is done.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+from skimage.transform import resize
+
+from bench.errors import BenchError
+from bench.problem import EvalGrid
+
+SCHEMA_VERSION = 1
+MANIFEST = "run.json"
+RESULTS_FILE = "results.parquet"
+ARTIFACT_SIZE = 64  # voxels: artifact volumes are at most 64³
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(temporary_path)`` and move the file onto ``path`` in one step."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(temporary)
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def downsample(volume: np.ndarray, size: int = ARTIFACT_SIZE) -> np.ndarray:
+    """``volume`` resized (anti-aliased, trilinear) so no axis exceeds ``size`` voxels.
+
+    The box is kept: voxel i of the result covers the same µm as on an
+    :class:`EvalGrid` of the new shape over the same bounds.
+    """
+    shape = tuple(min(n, size) for n in volume.shape)
+    if shape == volume.shape:
+        return np.asarray(volume, dtype=np.float32)
+    small = resize(volume.astype(np.float32), shape, order=1, anti_aliasing=True, preserve_range=True)
+    return small.astype(np.float32)
+
+
+def _half_precision(volumes: np.ndarray) -> tuple[np.ndarray, float]:
+    """float16 volumes scaled to peak magnitude 1, and the scale that restores them."""
+    scale = float(np.max(np.abs(volumes))) if volumes.size else 0.0
+    scale = scale if scale > 0 else 1.0
+    return (volumes / scale).astype(np.float16), scale
+
+
+def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    with open(path, "wb") as file:  # a file object: numpy would append ".npz" to a temporary name
+        np.savez_compressed(file, **arrays)
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+class ResultStore:
+    """Reads and writes one run folder; open it with :meth:`open`."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = Path(run_dir)
+        self.parts_dir = self.run_dir / "parts"
+        self.artifacts_root = self.run_dir / "artifacts"
+
+    @classmethod
+    def open(cls, run_dir: Path, *, inputs: Mapping[str, Any] | None = None) -> "ResultStore":
+        """Open (creating if needed) a run folder written with this schema version.
+
+        Raises :class:`BenchError` when the folder was written by another
+        schema version or is not a run folder at all.
+        """
+        store = cls(run_dir)
+        manifest = store.run_dir / MANIFEST
+        if manifest.exists():
+            store._check_manifest(manifest)
+            return store
+        if store.parts_dir.exists() and any(store.parts_dir.glob("*.parquet")):
+            raise BenchError(f"{store.run_dir} holds results but no {MANIFEST}: use another --out folder")
+        text = json.dumps(
+            {"schema_version": SCHEMA_VERSION, "created": now_iso(), "inputs": dict(inputs or {})}, indent=2
+        )
+        atomic_write(manifest, lambda p: p.write_text(text))
+        return store
+
+    def _check_manifest(self, manifest: Path) -> None:
+        try:
+            version = json.loads(manifest.read_text()).get("schema_version")
+        except (OSError, ValueError, AttributeError) as exc:
+            raise BenchError(f"cannot read {manifest} ({exc}): use another --out folder") from None
+        if version != SCHEMA_VERSION:
+            raise BenchError(
+                f"{self.run_dir} was written with results schema version {version}, this version writes "
+                f"{SCHEMA_VERSION}: use another --out folder (or move the old one away)"
+            )
+
+    # ----------------------------------------------------------------- jobs
+    def part_path(self, job_key: str) -> Path:
+        return self.parts_dir / f"{job_key}.parquet"
+
+    def artifact_dir(self, job_key: str) -> Path:
+        return self.artifacts_root / job_key
+
+    def job_status(self, job_key: str) -> str | None:
+        """``"ok"`` when the job is stored with every row ok, ``"failed"`` when stored otherwise, else None."""
+        path = self.part_path(job_key)
+        if not path.exists():
+            return None
+        status = pd.read_parquet(path, columns=["status"])["status"]
+        return "ok" if len(status) and (status == "ok").all() else "failed"
+
+    def write_artifacts(
+        self,
+        job_key: str,
+        *,
+        volumes: np.ndarray | None,
+        truth: np.ndarray | None,
+        grid: EvalGrid,
+        times_s: np.ndarray,
+        history: pd.DataFrame | None = None,
+        profiles: pd.DataFrame | None = None,
+        error: str | None = None,
+    ) -> Path:
+        """Write a job's small artifacts; call before :meth:`write_job`.
+
+        ``volumes.npz`` holds ``recon`` and ``truth`` as float16 arrays
+        (instants, ≤64, ≤64, ≤64) scaled to peak 1, with ``recon_scale`` and
+        ``truth_scale`` restoring the intensities, ``bounds_um`` (the eval
+        grid's box, so the small grid is ``EvalGrid(shape, bounds_um)``) and
+        ``times_s``.
+        """
+        folder = self.artifact_dir(job_key)
+        folder.mkdir(parents=True, exist_ok=True)
+        arrays: dict[str, np.ndarray] = {
+            "bounds_um": np.asarray(grid.bounds_um, dtype=np.float64),
+            "times_s": np.asarray(times_s, dtype=np.float64),
+        }
+        for name, stack in (("recon", volumes), ("truth", truth)):
+            if stack is not None:
+                small, scale = _half_precision(np.stack([downsample(v) for v in stack]))
+                arrays[name], arrays[f"{name}_scale"] = small, np.float64(scale)
+        atomic_write(folder / "volumes.npz", lambda p: _save_npz(p, arrays))
+        for name, table in (("history", history), ("profiles", profiles)):
+            if table is not None and len(table):
+                atomic_write(folder / f"{name}.parquet", lambda p, t=table: t.to_parquet(p, index=False))
+        if error:
+            atomic_write(folder / "error.txt", lambda p: p.write_text(error))
+        return folder
+
+    def write_job(self, job_key: str, rows: list[Mapping[str, Any]]) -> Path:
+        """Store a finished job's rows (atomically) and rebuild ``results.parquet``."""
+        table = pd.DataFrame([dict(row) for row in rows])
+        table["schema_version"] = SCHEMA_VERSION
+        atomic_write(self.part_path(job_key), lambda p: table.to_parquet(p, index=False))
+        return self.rebuild()
+
+    # ----------------------------------------------------------------- tables
+    def read_parts(self) -> pd.DataFrame:
+        """Every stored row, concatenated from the part files."""
+        parts = sorted(self.parts_dir.glob("*.parquet")) if self.parts_dir.exists() else []
+        tables = [pd.read_parquet(path) for path in parts]
+        return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
+
+    def rebuild(self) -> Path:
+        """Rewrite ``results.parquet`` as the concatenation of the parts."""
+        path = self.run_dir / RESULTS_FILE
+        table = self.read_parts()
+        atomic_write(path, lambda p: table.to_parquet(p, index=False))
+        return path
+
+    def read(self) -> pd.DataFrame:
+        """The run's result table (``results.parquet``; the parts if it is not yet written)."""
+        path = self.run_dir / RESULTS_FILE
+        return pd.read_parquet(path) if path.exists() else self.read_parts()
+
+
+def read_results(run_dir: str | Path) -> pd.DataFrame:
+    """The result table of a run folder, after checking its schema version."""
+    run_dir = Path(run_dir)
+    manifest = run_dir / MANIFEST
+    if not manifest.exists():
+        raise BenchError(f"{run_dir} is not a results folder (no {MANIFEST}); run 'python -m bench run' first")
+    store = ResultStore(run_dir)
+    store._check_manifest(manifest)
+    return store.read()

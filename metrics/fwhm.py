@@ -1,0 +1,58 @@
+"""Beamlet width: FWHM of x-profiles through the central beamlet at three depths (thesis §3.3, Fig. 4.9)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bench.errors import ParameterError
+from bench.normalise import NormalisationParams, NormalisedMetric
+from bench.problem import Problem
+from bench.profiles import PROFILE_Z_UM, central_beamlet, line_profile_x, profile_fwhm
+
+
+@dataclass(frozen=True)
+class FWHMParams(NormalisationParams):
+    z_um: tuple[float, ...] = PROFILE_Z_UM
+    """Depths of the profiles, µm (thesis Fig. 4.9: −700, 0, 700)."""
+    search_fwhm: float = 1.5
+    """Half-width of the peak search around the nominal beamlet centre, in nominal FWHMs."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.search_fwhm > 0:
+            raise ParameterError(f"fwhm.search_fwhm must be positive, not {self.search_fwhm}")
+
+
+def column(z_um: float, *, truth: bool = False) -> str:
+    """Result column of the FWHM at depth ``z_um``: ``fwhm_um_z-700`` or ``fwhm_truth_um_z-700``."""
+    return f"fwhm{'_truth' if truth else ''}_um_z{z_um:g}"
+
+
+class FWHM(NormalisedMetric):
+    """FWHM (µm) of the reconstructed and the true beamlet along x.
+
+    The profile runs along x at the nominal y of the beamlet nearest the axis,
+    through its actual peak found within ±``search_fwhm`` nominal FWHMs of the
+    nominal x (so an advected beamlet at a later instant is still found).
+    Values are NaN where the depth lies outside the grid, no peak is found or
+    the profile never falls to half maximum.
+    """
+
+    name = "fwhm"
+    description = "FWHM of x-profiles through the central beamlet at z = −700, 0, 700 µm"
+    Params = FWHMParams
+
+    def compare(self, v: np.ndarray, t: np.ndarray, problem: Problem, instant: int) -> dict[str, float]:
+        beamlet = central_beamlet(problem.beamlets)
+        values: dict[str, float] = {}
+        for z in self.params.z_um:
+            for truth, volume in ((False, v), (True, t)):
+                width = math.nan
+                if beamlet is not None:
+                    x, profile = line_profile_x(volume, problem.eval_grid, y_um=beamlet.y_um, z_um=z)
+                    width = profile_fwhm(x, profile, beamlet, search_fwhm=self.params.search_fwhm)
+                values[column(z, truth=truth)] = width
+        return values

@@ -1,0 +1,468 @@
+"""The run loop with hand-made plug-ins and problems: storage, resume, failures, CLI exit codes."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+import textwrap
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from skimage.metrics import structural_similarity
+
+from bench import cli
+from bench import registry as plugin_registry
+from bench.errors import BenchError
+from bench.geometry import FIMicGeometry
+from bench.normalise import normalise_pair
+from bench.problem import Beamlet, EvalGrid, Problem
+from bench import resources
+from bench.resources import ResourceMeter
+from bench.results import ARTIFACT_SIZE, SCHEMA_VERSION, ResultStore, atomic_write, downsample, read_results
+from bench.runner import make_plan, run
+
+ROOT = Path(__file__).resolve().parent.parent
+
+METHODS = '''
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from bench.plugins import Method
+from bench.problem import Reconstruction
+
+CALLS = []  # (method, dataset) of every reconstruct call
+
+
+def _result(volumes, iterations=1, device="cpu"):
+    history = pd.DataFrame({"iteration": [1, 2], "wall_s": [0.0, 0.1], "instant": [0, 0], "loss": [1.0, 0.5]})
+    return Reconstruction(volumes=volumes.astype(np.float32), history=history, iterations=iterations, device=device)
+
+
+@dataclass(frozen=True)
+class ExactParams:
+    gain: float = 2.0
+    iterations: int = 3
+
+    def __post_init__(self):
+        if self.gain <= 0:
+            raise ValueError(f"gain must be positive, not {self.gain}")
+
+
+class Exact(Method):
+    name = "exact"
+    description = "gain × the ground truth (test double)"
+    Params = ExactParams
+    profiles = {"quick": {"iterations": 2}, "paper": {}}
+
+    def reconstruct(self, problem, *, progress=None):
+        CALLS.append((self.name, problem.dataset))
+        for i in range(self.params.iterations):
+            progress(i + 1, self.params.iterations)
+        return _result(self.params.gain * problem.ground_truth, self.params.iterations)
+
+
+class Noisy(Method):
+    name = "noisy"
+    description = "ground truth plus seeded noise (test double)"
+
+    def reconstruct(self, problem, *, progress=None):
+        CALLS.append((self.name, problem.dataset))
+        rng = np.random.default_rng(0)
+        return _result(problem.ground_truth + 0.1 * rng.standard_normal(problem.ground_truth.shape))
+
+
+@dataclass(frozen=True)
+class DeviceParams:
+    device: str = "cpu"
+
+
+class OnDevice(Method):
+    name = "ondevice"
+    description = "reports its device parameter (test double)"
+    Params = DeviceParams
+
+    def reconstruct(self, problem, *, progress=None):
+        CALLS.append((self.name, problem.dataset))
+        return _result(problem.ground_truth, device=self.params.device)
+
+
+class Broken(Method):
+    name = "broken"
+    description = "raises (test double)"
+
+    def reconstruct(self, problem, *, progress=None):
+        CALLS.append((self.name, problem.dataset))
+        raise RuntimeError("diverged at iteration 3")
+
+
+class NaNs(Method):
+    name = "nans"
+    description = "returns a NaN voxel (test double)"
+
+    def reconstruct(self, problem, *, progress=None):
+        CALLS.append((self.name, problem.dataset))
+        volumes = problem.ground_truth.copy()
+        volumes[0, 1, 2, 3] = np.nan
+        return _result(volumes)
+
+
+class WrongShape(Method):
+    name = "wrongshape"
+    description = "returns one z-slice too few (test double)"
+
+    def reconstruct(self, problem, *, progress=None):
+        CALLS.append((self.name, problem.dataset))
+        return _result(problem.ground_truth[:, 1:])
+
+
+class Interrupted(Method):
+    name = "interrupted"
+    description = "Ctrl-C during its second job (test double)"
+
+    def reconstruct(self, problem, *, progress=None):
+        CALLS.append((self.name, problem.dataset))
+        if sum(1 for c in CALLS if c[0] == self.name) == 2:
+            raise KeyboardInterrupt
+        return _result(problem.ground_truth)
+'''
+
+DATASETS = '''
+from dataclasses import dataclass
+
+from bench.plugins import Dataset
+
+
+@dataclass(frozen=True)
+class TinyParams:
+    seed: int = 0
+    shift_um: float = 20.0
+
+
+class TinyA(Dataset):
+    name = "tiny_a"
+    description = "test dataset"
+    Params = TinyParams
+    profiles = {"quick": {"seed": 1}, "paper": {}}
+
+
+class TinyB(Dataset):
+    name = "tiny_b"
+    description = "test dataset"
+    Params = TinyParams
+'''
+
+GRID = EvalGrid((12, 16, 64))
+BEAMLETS = tuple(Beamlet(x, y) for y in (-250.0, 250.0) for x in (-500.0, 0.0, 500.0))
+ALL_METRICS = ("ssim", "psnr_db", "nrmse", "mse", "fwhm_um_z-700", "fwhm_um_z0", "fwhm_um_z700",
+               "fwhm_truth_um_z-700", "fwhm_truth_um_z0", "fwhm_truth_um_z700")
+
+
+def beamlet_truth(shift_um: float) -> np.ndarray:
+    """Two instants of Gaussian beamlets (FWHM 90 µm), the second shifted along x by ``shift_um``."""
+    points = GRID.points_um()
+    x, y = points[..., 0], points[..., 1]
+    sigma = 90.0 / 2.3548
+    volumes = [sum(np.exp(-((x - b.x_um - dx) ** 2 + (y - b.y_um) ** 2) / (2 * sigma**2)) for b in BEAMLETS)
+               for dx in (0.0, shift_um)]
+    return np.stack(volumes).astype(np.float32)
+
+
+class FakeStore:
+    """``ensure_dataset`` and ``load_problem`` of bench.dataset_store, counting their calls."""
+
+    def __init__(self) -> None:
+        self.ensured: list[tuple[str, dict, str]] = []
+        self.loaded: list[tuple[str, tuple | None, int]] = []
+
+    def ensure_dataset(self, name, *, root, overrides, profile, progress):
+        self.ensured.append((name, dict(overrides or {}), profile))
+        path = Path(root) / name
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def load_problem(self, path, *, views, binning):
+        self.loaded.append((Path(path).name, views, binning))
+        geometry = FIMicGeometry.default().subset(views).binned(binning)
+        n_views, size = len(geometry.view_numbers), geometry.ei_size_px
+        truth = beamlet_truth(20.0)
+        images = np.zeros((2, n_views, size, size), np.float32)
+        return Problem(Path(path).name, geometry, images, np.array([0.0, 0.1]), GRID, truth, BEAMLETS)
+
+
+@pytest.fixture()
+def plugins(tmp_path_factory) -> plugin_registry.Registry:
+    """The test methods and datasets, and the repository's metrics."""
+    folder = tmp_path_factory.mktemp("plugins")
+    (folder / "methods").mkdir()
+    (folder / "datasets").mkdir()
+    (folder / "methods" / "fakes.py").write_text(textwrap.dedent(METHODS))
+    (folder / "datasets" / "tiny.py").write_text(textwrap.dedent(DATASETS))
+    shutil.copytree(ROOT / "metrics", folder / "metrics", ignore=shutil.ignore_patterns("__pycache__"))
+    registry = plugin_registry.discover([folder], use_entry_points=False)
+    assert registry.problems == []
+    return registry
+
+
+def calls(registry: plugin_registry.Registry) -> list[tuple[str, str]]:
+    return sys.modules[registry.get("methods", "exact").__module__].CALLS
+
+
+def do_run(registry, tmp_path, store, *, methods="exact", datasets="tiny_a,tiny_b", assignments=None,
+           profile="quick", views=None, device="cpu"):
+    plan = make_plan(registry, methods=methods, datasets=datasets, profile=profile, assignments=assignments,
+                     views=views, device=device)
+    outcome = run(plan, out=tmp_path / "results", data_root=tmp_path / "data", progress=False,
+                  ensure_dataset=store.ensure_dataset, load_problem=store.load_problem)
+    return plan, outcome
+
+
+def test_a_run_stores_one_row_per_method_dataset_and_instant(plugins, tmp_path):
+    store = FakeStore()
+    plan, outcome = do_run(plugins, tmp_path, store, methods="exact,noisy")
+    table = read_results(outcome.run_dir)
+    assert len(table) == 2 * 2 * 2 and set(table["status"]) == {"ok"}
+    assert outcome.run_dir == tmp_path / "results" / plan.run_id
+    assert sorted(outcome.computed) == sorted(job.key for job in plan.jobs()) and outcome.skipped == []
+    for column in ("run_id", "job_key", "method", "params", "dataset", "dataset_params", "dataset_key", "instant",
+                   "t_s", *ALL_METRICS, "normalisation", "status", "error", "wall_s", "cpu_s", "peak_mem_mb",
+                   "iterations", "threads", "device", "git_commit", "machine", "schema_version", "timestamp"):
+        assert column in table.columns, column
+    exact = table[table["method"] == "exact"]
+    assert json.loads(exact["params"].iloc[0]) == {"gain": 2.0, "iterations": 2}  # quick profile
+    assert json.loads(table[table["dataset"] == "tiny_a"]["dataset_params"].iloc[0]) == {"seed": 1, "shift_um": 20.0}
+    assert (exact["iterations"] == 2).all() and (table["schema_version"] == SCHEMA_VERSION).all()
+    assert (table["peak_mem_mb"] > 0).all() and (table["wall_s"] >= 0).all() and (table["threads"] >= 1).all()
+    assert (table["normalisation"] == "percentile").all() and (table["git_commit"] != "").all()
+    assert sorted(table["t_s"].unique()) == [0.0, 0.1]
+    # A gain changes nothing after normalisation: the exact method scores perfectly.
+    assert np.allclose(exact["ssim"], 1.0) and (exact["psnr_db"] > 60).all()
+    assert np.allclose(exact["fwhm_um_z0"], exact["fwhm_truth_um_z0"])
+    assert np.allclose(exact["fwhm_truth_um_z0"], 90.0, atol=0.1 * GRID.spacing_um[0])
+    # The stored SSIM of the noisy method is scikit-image's on the same arrays.
+    noisy = table[(table["method"] == "noisy") & (table["dataset"] == "tiny_b") & (table["instant"] == 1)]
+    truth = beamlet_truth(20.0)[1]
+    recon = (truth + 0.1 * np.random.default_rng(0).standard_normal((2, *GRID.shape))[1]).astype(np.float32)
+    v, t = normalise_pair(recon, truth, "percentile")
+    expected = structural_similarity(t, v, data_range=1.0, gaussian_weights=True, sigma=1.5,
+                                     use_sample_covariance=False)
+    assert noisy["ssim"].iloc[0] == pytest.approx(expected, rel=1e-9) and expected < 0.99
+    # Each dataset was built once and loaded once, with the quick binning.
+    assert [e[0] for e in store.ensured] == ["tiny_a", "tiny_b"] and {e[2] for e in store.ensured} == {"quick"}
+    assert [(name, b) for name, _, b in store.loaded] == [("tiny_a", 4), ("tiny_b", 4)]
+
+
+def test_artifacts_are_small_and_complete(plugins, tmp_path):
+    _, outcome = do_run(plugins, tmp_path, FakeStore(), datasets="tiny_a")
+    key = outcome.computed[0]
+    folder = outcome.run_dir / "artifacts" / key
+    with np.load(folder / "volumes.npz") as saved:
+        assert saved["recon"].dtype == np.float16 and saved["truth"].dtype == np.float16
+        assert saved["recon"].shape == (2, 12, 16, min(64, ARTIFACT_SIZE))
+        assert max(saved["recon"].shape[1:]) <= ARTIFACT_SIZE
+        restored = saved["recon"].astype(np.float32) * saved["recon_scale"]
+        assert np.allclose(restored, 2.0 * beamlet_truth(20.0), atol=2e-3 * restored.max())
+        assert np.allclose(saved["bounds_um"], GRID.bounds_um)
+    assert list(pd.read_parquet(folder / "history.parquet")["loss"]) == [1.0, 0.5]
+    profiles = pd.read_parquet(folder / "profiles.parquet")
+    assert set(profiles["z_um"]) == {-700.0, 0.0, 700.0} and set(profiles["instant"]) == {0, 1}
+    assert (outcome.run_dir / "parts" / f"{key}.parquet").exists()
+    assert not list(outcome.run_dir.rglob("*.tmp"))
+
+
+def test_a_repeated_run_computes_nothing(plugins, tmp_path):
+    store = FakeStore()
+    plan, first = do_run(plugins, tmp_path, store)
+    n_calls, n_ensured = len(calls(plugins)), len(store.ensured)
+    before = read_results(first.run_dir)
+    _, second = do_run(plugins, tmp_path, store)
+    assert second.computed == [] and sorted(second.skipped) == sorted(first.computed)
+    assert len(calls(plugins)) == n_calls and len(store.ensured) == n_ensured and len(store.loaded) == 2
+    pd.testing.assert_frame_equal(read_results(second.run_dir), before)
+
+
+def test_run_and_job_keys_follow_the_inputs(plugins, tmp_path):
+    base = make_plan(plugins, methods="exact,noisy", datasets="tiny_a")
+    assert make_plan(plugins, methods="noisy,exact", datasets="tiny_a").run_id == base.run_id
+    changed = make_plan(plugins, methods="exact,noisy", datasets="tiny_a", assignments=["exact.gain=3"])
+    assert changed.run_id != base.run_id
+    keys = {j.method.name: j.key for j in base.jobs()}
+    new_keys = {j.method.name: j.key for j in changed.jobs()}
+    assert new_keys["noisy"] == keys["noisy"] and new_keys["exact"] != keys["exact"]
+    assert make_plan(plugins, methods="exact", datasets="tiny_a", views=(9, 10, 11)).jobs()[0].key != keys["exact"]
+    assert make_plan(plugins, methods="exact", datasets="tiny_a", profile="paper").binning == 1
+    assert make_plan(plugins, methods="exact", datasets="tiny_a", assignments=["problem.binning=2"]).binning == 2
+
+
+def test_an_interrupted_run_resumes_where_it_stopped(plugins, tmp_path):
+    store = FakeStore()
+    with pytest.raises(KeyboardInterrupt):
+        do_run(plugins, tmp_path, store, methods="interrupted")
+    assert calls(plugins) == [("interrupted", "tiny_a"), ("interrupted", "tiny_b")]
+    plan = make_plan(plugins, methods="interrupted", datasets="tiny_a,tiny_b")
+    stored = read_results(tmp_path / "results" / plan.run_id)
+    assert list(stored["dataset"].unique()) == ["tiny_a"] and len(stored) == 2  # whole jobs only
+    _, outcome = do_run(plugins, tmp_path, store, methods="interrupted")
+    assert calls(plugins)[2:] == [("interrupted", "tiny_b")]  # tiny_a is not recomputed
+    assert len(outcome.skipped) == 1 and len(outcome.computed) == 1
+    assert len(outcome.table) == 4 and set(outcome.table["status"]) == {"ok"}
+
+
+def test_a_failing_method_is_recorded_and_the_others_still_run(plugins, tmp_path):
+    store = FakeStore()
+    _, outcome = do_run(plugins, tmp_path, store, methods="broken,exact")
+    table = outcome.table
+    broken, exact = table[table["method"] == "broken"], table[table["method"] == "exact"]
+    assert len(broken) == 4 and set(broken["status"]) == {"failed"} and set(exact["status"]) == {"ok"}
+    assert broken["error"].str.contains("RuntimeError: diverged at iteration 3").all()
+    assert broken["ssim"].isna().all() and outcome.failed
+    trace = (outcome.run_dir / "artifacts" / broken["job_key"].iloc[0] / "error.txt").read_text()
+    assert "Traceback" in trace and "diverged" in trace
+    # A repeated run tries the failed jobs again and keeps the good ones.
+    n_exact = calls(plugins).count(("exact", "tiny_a"))
+    _, again = do_run(plugins, tmp_path, store, methods="broken,exact")
+    assert calls(plugins).count(("broken", "tiny_a")) == 2 and calls(plugins).count(("exact", "tiny_a")) == n_exact
+    assert len(again.computed) == 2 and len(again.skipped) == 2
+
+
+@pytest.mark.parametrize(("method", "message"), [("nans", "1 NaN or infinite voxels"),
+                                                 ("wrongshape", "expected (2, 12, 16, 64)")])
+def test_invalid_volumes_are_recorded_as_failed(plugins, tmp_path, method, message):
+    _, outcome = do_run(plugins, tmp_path, FakeStore(), methods=method, datasets="tiny_a")
+    assert set(outcome.table["status"]) == {"failed"} and outcome.failed
+    assert outcome.table["error"].str.contains(message, regex=False).all()
+
+
+def test_the_device_reaches_methods_with_a_device_parameter(plugins, tmp_path):
+    plan, outcome = do_run(plugins, tmp_path, FakeStore(), methods="ondevice,exact", datasets="tiny_a",
+                           device="cuda:1")
+    devices = dict(zip(outcome.table["method"], outcome.table["device"]))
+    assert devices == {"ondevice": "cuda:1", "exact": "cpu"}
+    assert {j.method.name: j.device for j in plan.jobs()} == {"ondevice": "cuda:1", "exact": "cpu"}
+    explicit = make_plan(plugins, methods="ondevice", datasets="tiny_a", device="cuda", assignments=["ondevice.device=cpu"])
+    assert explicit.methods[0].params.device == "cpu"
+
+
+def test_views_and_overrides_reach_the_dataset_store(plugins, tmp_path):
+    store = FakeStore()
+    _, outcome = do_run(plugins, tmp_path, store, datasets="tiny_a", views=(9, 10, 11),
+                        assignments=["tiny_a.seed=5", "problem.binning=8"])
+    assert store.ensured == [("tiny_a", {"seed": "5"}, "quick")]
+    assert store.loaded == [("tiny_a", (9, 10, 11), 8)]
+    assert set(outcome.table["views"]) == {"9,10,11"} and set(outcome.table["binning"]) == {8}
+
+
+def test_a_run_folder_of_another_schema_is_refused(plugins, tmp_path):
+    plan = make_plan(plugins, methods="exact", datasets="tiny_a")
+    folder = tmp_path / "results" / plan.run_id
+    folder.mkdir(parents=True)
+    (folder / "run.json").write_text(json.dumps({"schema_version": SCHEMA_VERSION + 1}))
+    with pytest.raises(BenchError, match="schema version .* use another --out"):
+        do_run(plugins, tmp_path, FakeStore(), datasets="tiny_a")
+    with pytest.raises(BenchError, match="use another --out"):
+        read_results(folder)
+
+
+def test_an_atomic_write_that_fails_leaves_the_old_file(tmp_path):
+    path = tmp_path / "part.parquet"
+    pd.DataFrame({"a": [1, 2]}).to_parquet(path)
+
+    def half_written(temporary: Path) -> None:
+        temporary.write_bytes(b"PAR1 partial")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        atomic_write(path, half_written)
+    assert list(pd.read_parquet(path)["a"]) == [1, 2] and list(tmp_path.iterdir()) == [path]
+
+
+def test_results_without_a_manifest_are_refused(tmp_path):
+    (tmp_path / "parts").mkdir()
+    pd.DataFrame({"a": [1]}).to_parquet(tmp_path / "parts" / "x.parquet")
+    with pytest.raises(BenchError, match="no run.json"):
+        ResultStore.open(tmp_path)
+
+
+# ------------------------------------------------------------------ the command line
+@pytest.fixture()
+def command_line(plugins, monkeypatch, tmp_path):
+    """``bench.cli.main`` with the test plug-ins and a fake dataset store."""
+    store = FakeStore()
+    fake = types.ModuleType("bench.dataset_store")
+    fake.ensure_dataset, fake.load_problem = store.ensure_dataset, store.load_problem
+    monkeypatch.setitem(sys.modules, "bench.dataset_store", fake)
+    monkeypatch.setattr(plugin_registry, "default_registry", lambda: plugins)
+
+    def main(*args: str) -> int:
+        return cli.main(["run", "--out", str(tmp_path / "results"), "--data", str(tmp_path / "data"), "--quiet",
+                         "--datasets", "tiny_a", *args])
+
+    return main
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--set", "exact.nope=1"], "unknown parameter 'nope' of exact; known: gain, iterations"),
+    (["--set", "exact.gain=abc"], "parameter 'exact.gain' must be float, not 'abc'"),
+    (["--set", "exact.gain=-1"], "exact: gain must be positive"),
+    (["--set", "exact.iterations=2.5"], "must be int"),
+    (["--set", "nosuch.x=1"], "no plug-in named 'nosuch'; known: broken, exact, fwhm"),
+    (["--set", "exact=1"], "--set takes plugin.key=value"),
+    (["--set", "exact.gain"], "--set takes key=value"),
+    (["--set", "noisy.x=1"], "method 'noisy' is not in this run"),
+    (["--set", "problem.binning=3"], "problem.binning must be 1, 2, 4 or 8"),
+    (["--set", "problem.views=1"], "unknown parameter 'views' of problem"),
+    (["--set", "ssim.normalisation=zscore"], "unknown normalisation 'zscore'"),
+    (["--methods", "nosuch"], "unknown method 'nosuch'; available: broken, exact,"),
+    (["--views", "9,x"], "cannot read view list"),
+])
+def test_bad_arguments_exit_2_with_one_line(command_line, capsys, args, message):
+    argv = ["--methods", "exact", *args] if "--methods" not in args else args
+    assert command_line(*argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_exit_status_is_1_when_a_job_failed_else_0(command_line, capsys, tmp_path):
+    assert command_line("--methods", "exact") == 0
+    out = capsys.readouterr().out
+    assert "results:" in out and "exact" in out and "1 job(s) computed" in out
+    assert command_line("--methods", "exact,broken") == 1
+    out = capsys.readouterr().out
+    assert "failed: broken on tiny_a: RuntimeError: diverged" in out
+    assert command_line("--methods", "exact") == 0
+    assert "0 job(s) computed, 1 already stored" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ store and meter details
+def test_downsampled_artifacts_keep_the_box():
+    grid = EvalGrid((40, 96, 200))
+    x = grid.points_um()[..., 0]
+    volume = np.exp(-((x - 100.0) ** 2) / (2 * 40.0**2)).astype(np.float32)
+    small = downsample(volume)
+    assert small.shape == (40, 64, 64)
+    small_x = EvalGrid(small.shape, grid.bounds_um).axis_um("x")
+    profile = small[20, 32]
+    assert small_x[np.argmax(profile)] == pytest.approx(100.0, abs=grid.spacing_um[0] * 200 / 64)
+    assert profile.max() == pytest.approx(1.0, abs=0.05)
+
+
+def test_the_meter_sees_memory_and_cpu_of_its_block():
+    if not resources._reset_peak_rss():
+        pytest.skip("this kernel cannot reset the peak RSS: the meter reports the process's lifetime peak")
+    with ResourceMeter() as idle:
+        pass
+    with ResourceMeter() as busy:
+        block = np.ones(40_000_000)  # 305 MiB
+        start = time.process_time()
+        while time.process_time() - start < 0.2:
+            block[:1000] += 1.0
+    assert busy.peak_mem_mb - idle.peak_mem_mb > 250
+    assert busy.cpu_s >= 0.2 and busy.wall_s >= 0.2 and busy.threads >= 1
+    assert math.isnan(busy.peak_gpu_mem_mb)
