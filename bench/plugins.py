@@ -61,9 +61,15 @@ class Dataset(Plugin):
 
 
 class Metric(Plugin):
-    """A figure of merit comparing a reconstructed volume with the ground truth."""
+    """A figure of merit comparing a reconstructed volume with the ground truth.
+
+    ``scope = "instant"`` metrics implement :meth:`compute` (one instant);
+    ``scope = "pair"`` metrics implement :meth:`compute_pair` on the first two
+    instants (e.g. velocity), run once per job.
+    """
 
     needs_ground_truth: ClassVar[bool] = True
+    scope: ClassVar[str] = "instant"
 
     def __init__(self, params: Any | None = None) -> None:
         self.params = params if params is not None else self.make_params()
@@ -72,4 +78,8 @@ class Metric(Plugin):
         self, volume: np.ndarray, truth: np.ndarray, problem: Problem, instant: int
     ) -> dict[str, float]:
         """Metric values for one instant; keys become result columns."""
+        raise NotImplementedError
+
+    def compute_pair(self, volumes: np.ndarray, problem: Problem) -> tuple[dict[str, float], Any]:
+        """Values for the job (keys become result columns) and a table stored as an artifact."""
         raise NotImplementedError

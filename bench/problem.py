@@ -7,7 +7,7 @@ coordinates are in µm with the origin at the centre of the measurement box.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -74,6 +74,8 @@ class Problem:
     ground_truth: np.ndarray | None = None
     beamlets: tuple[Beamlet, ...] = ()
     meta: dict[str, Any] = field(default_factory=dict)
+    true_displacement_um: Callable[[np.ndarray], np.ndarray] | None = None
+    """Displacement (N, 3) µm from the first to the second instant of points (N, 3) µm at t₀, when known."""
 
     def __post_init__(self) -> None:
         n_views = len(self.geometry.view_numbers)

@@ -5,7 +5,7 @@ Layout::
     run.json                    schema version and the run's inputs
     parts/<job-key>.parquet     the rows of one finished (method, dataset) job
     artifacts/<job-key>/        volumes.npz (≤ 64³ float16 recon and truth),
-                                history.parquet, profiles.parquet, error.txt
+                                history.parquet, profiles.parquet, velocity.parquet, error.txt
     results.parquet             every part concatenated: one row per
                                 (method, params, dataset, instant)
 
@@ -138,8 +138,7 @@ class ResultStore:
         truth: np.ndarray | None,
         grid: EvalGrid,
         times_s: np.ndarray,
-        history: pd.DataFrame | None = None,
-        profiles: pd.DataFrame | None = None,
+        tables: Mapping[str, pd.DataFrame | None] | None = None,
         error: str | None = None,
     ) -> Path:
         """Write a job's small artifacts; call before :meth:`write_job`.
@@ -148,7 +147,8 @@ class ResultStore:
         (instants, ≤64, ≤64, ≤64) scaled to peak 1, with ``recon_scale`` and
         ``truth_scale`` restoring the intensities, ``bounds_um`` (the eval
         grid's box, so the small grid is ``EvalGrid(shape, bounds_um)``) and
-        ``times_s``.
+        ``times_s``. Each of ``tables`` (``history``, ``profiles``,
+        ``velocity``) is written as ``<name>.parquet``.
         """
         folder = self.artifact_dir(job_key)
         folder.mkdir(parents=True, exist_ok=True)
@@ -161,7 +161,7 @@ class ResultStore:
                 small, scale = _half_precision(np.stack([downsample(v) for v in stack]))
                 arrays[name], arrays[f"{name}_scale"] = small, np.float64(scale)
         atomic_write(folder / "volumes.npz", lambda p: _save_npz(p, arrays))
-        for name, table in (("history", history), ("profiles", profiles)):
+        for name, table in (tables or {}).items():
             if table is not None and len(table):
                 atomic_write(folder / f"{name}.parquet", lambda p, t=table: t.to_parquet(p, index=False))
         if error:

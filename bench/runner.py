@@ -42,7 +42,8 @@ from bench.results import ResultStore, now_iso
 
 PROBLEM = "problem"
 SUMMARY_COLUMNS = ("method", "dataset", "instant", "status", "ssim", "psnr_db", "nrmse", "fwhm_um_z0",
-                   "fwhm_truth_um_z0", "iterations", "wall_s", "peak_mem_mb")
+                   "fwhm_truth_um_z0", "velocity_rms_pct", "truth_velocity_rms_pct", "iterations", "wall_s",
+                   "peak_mem_mb")
 
 
 @dataclass(frozen=True)
@@ -305,7 +306,7 @@ def score_instant(volume: np.ndarray, truth: np.ndarray | None, problem: Problem
 
     values: dict[str, float] = {}
     for metric in metrics:
-        if truth is None and metric.needs_ground_truth:
+        if metric.scope != "instant" or (truth is None and metric.needs_ground_truth):
             continue
         try:
             if isinstance(metric, NormalisedMetric):
@@ -328,6 +329,24 @@ class JobResult:
     profiles: pd.DataFrame | None
     recon: Reconstruction | None
     trace: str
+    velocity: pd.DataFrame | None = None
+
+
+def score_pair(volumes: np.ndarray, problem: Problem, metrics: list[Any]) -> tuple[dict[str, float], pd.DataFrame | None]:
+    """The job-level values of the ``scope = "pair"`` metrics (velocity) and their tables."""
+    values: dict[str, float] = {}
+    tables = []
+    for metric in metrics:
+        if metric.scope != "pair" or (problem.ground_truth is None and metric.needs_ground_truth):
+            continue
+        try:
+            found, table = metric.compute_pair(volumes, problem)
+        except Exception as exc:
+            raise RuntimeError(f"metric {metric.name}: {type(exc).__name__}: {exc}") from exc
+        values.update(found)
+        if table is not None and len(table):
+            tables.append(table.assign(metric=metric.name))
+    return values, pd.concat(tables, ignore_index=True) if tables else None
 
 
 def run_job(job: Job, problem: Problem, metrics: list[Any], *, progress: bool = True) -> JobResult:
@@ -341,7 +360,7 @@ def run_job(job: Job, problem: Problem, metrics: list[Any], *, progress: bool = 
     recon: Reconstruction | None = None
     error = trace = ""
     values: list[dict[str, float]] = [{} for _ in range(problem.n_instants)]
-    profiles = None
+    profiles = velocity = None
     with ResourceMeter(job.device) as meter, _method_bar(f"{job.method.name} on {job.dataset.name}", progress) as bar:
         try:
             recon = job.method.cls(job.method.params).reconstruct(problem, progress=bar)
@@ -353,7 +372,8 @@ def run_job(job: Job, problem: Problem, metrics: list[Any], *, progress: bool = 
         try:
             scored = [score_instant(recon.volumes[i], truth[i] if truth is not None else None, problem, i, metrics)
                       for i in range(problem.n_instants)]
-            values = [v for v, _ in scored]
+            pair_values, velocity = score_pair(recon.volumes, problem, metrics)
+            values = [{**v, **pair_values} for v, _ in scored]
             profiles = pd.concat([p for _, p in scored], ignore_index=True)
         except RuntimeError as exc:
             error, trace = str(exc), traceback.format_exc()
@@ -373,7 +393,8 @@ def run_job(job: Job, problem: Problem, metrics: list[Any], *, progress: bool = 
         "machine": machine(device),
         "timestamp": now_iso(),
     }
-    return JobResult(columns, values, profiles if ok else None, recon if ok else None, trace)
+    return JobResult(columns, values, profiles if ok else None, recon if ok else None, trace,
+                     velocity if ok else None)
 
 
 def store_job(store: ResultStore, plan: Plan, job: Job, problem: Problem, dataset_path: Path,
@@ -386,8 +407,11 @@ def store_job(store: ResultStore, plan: Plan, job: Job, problem: Problem, datase
         truth=problem.ground_truth,
         grid=problem.eval_grid,
         times_s=problem.times_s,
-        history=result.recon.history if result.recon is not None else None,
-        profiles=result.profiles,
+        tables={
+            "history": result.recon.history if result.recon is not None else None,
+            "profiles": result.profiles,
+            "velocity": result.velocity,
+        },
         error=result.trace,
     )
     shared = {
