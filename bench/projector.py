@@ -1,0 +1,376 @@
+"""Shift-and-add projector of the FIMic: the system matrix of the classical methods.
+
+With a lateral voxel pitch equal to the object-space pixel size s = 1/k
+(``geometry.um_per_px``), the affine orthographic model of every view
+(thesis Eq. 2.1, :mod:`bench.geometry`)::
+
+    u = k·(x + a_x·z) + b_x − o_u,    v = k·(y + a_y·z) + b_y − o_v
+
+maps voxel (i, j) of slice z to the elemental-image (EI) position
+(i + c_u(z), j + c_v(z)): each slice is only translated, by k·a·z plus a
+constant offset. A voxel spreads over the 4 pixels around that position with
+bilinear weights (1 − f)·(1 − g), f·(1 − g), (1 − f)·g, f·g ≥ 0, which sum
+to 1 per voxel and view (less where the footprint leaves the EI). An image
+pixel is the sum of its weighted voxels over all slices (no Δz factor: the
+intensity scale of the reconstruction is the one of the images).
+
+The forward and adjoint are gathers compiled with numba (rows of the images,
+respectively rows of the volume, run in parallel), so no two threads write
+the same element. The adjoint uses the same weights, so it is the exact
+transpose. An optional Gaussian point-spread function (σ in EI px) blurs the
+projections; it is symmetric (zero padding), so its adjoint is itself.
+
+References
+----------
+DESIGN.md §4; thesis Eq. 2.1.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse
+import torch
+from numba import njit, prange, uint64
+from scipy.ndimage import gaussian_filter, gaussian_filter1d
+
+from bench.errors import BenchError, ParameterError
+from bench.geometry import FIMicGeometry
+from bench.problem import DEFAULT_BOUNDS_UM, EvalGrid
+
+# A shift this close to an integer (px) is that integer: exact shifts stay 1-tap.
+_SNAP_PX = 1e-9
+# Image rows per forward task: the rows a block reads from one slice stay contiguous.
+_ROW_BLOCK = 16
+
+
+@njit(inline="always", cache=True)
+def _axpy(dst, dst_start, src, src_start, count, weight):  # pragma: no cover - compiled
+    """dst[dst_start + t] += weight·src[src_start + t] for t < count.
+
+    Unsigned indices spare numba's negative-index wraparound, which would
+    keep LLVM from vectorising the loop (5× slower).
+    """
+    d = uint64(dst_start)
+    s = uint64(src_start)
+    for t in range(uint64(count)):
+        dst[d + t] += weight * src[s + t]
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _forward_kernel(volume, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cover - compiled
+    """out[n, v, u] = Σ_k Σ_taps w · volume[k, v − iv − ty, u − iu − tx].
+
+    Parallel over blocks of ``_ROW_BLOCK`` image rows of one view (each block
+    owns its rows); within a block the slices are the outer loop, so every
+    slice is read as a few contiguous rows.
+    """
+    n_views, h, w = out.shape
+    nz, ny, nx = volume.shape
+    n_blocks = (h + _ROW_BLOCK - 1) // _ROW_BLOCK
+    for p in prange(n_views * n_blocks):
+        n = p // n_blocks
+        v0 = (p - n * n_blocks) * _ROW_BLOCK
+        v1 = min(h, v0 + _ROW_BLOCK)
+        out[n, v0:v1] = 0
+        for k in range(nz):
+            ju = iu[n, k]
+            for v in range(v0, v1):
+                row = out[n, v]
+                for ty in range(2):
+                    j = v - iv[n, k] - ty
+                    wy = wv0[n, k] if ty == 0 else wv1[n, k]
+                    if j < 0 or j >= ny or wy == 0:
+                        continue
+                    src = volume[k, j]
+                    for tx in range(2):
+                        weight = wy * (wu0[n, k] if tx == 0 else wu1[n, k])
+                        lo = max(0, ju + tx)
+                        hi = min(w, nx + ju + tx)
+                        if weight != 0 and hi > lo:
+                            _axpy(row, lo, src, lo - ju - tx, hi - lo, weight)
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _adjoint_kernel(images, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cover - compiled
+    """out[k, j, i] = Σ_n Σ_taps w · images[n, j + iv + ty, i + iu + tx] (parallel over volume rows)."""
+    n_views, h, w = images.shape
+    nz, ny, nx = out.shape
+    for p in prange(nz * ny):
+        k = p // ny
+        j = p - k * ny
+        row = out[k, j]
+        row[:] = 0
+        for n in range(n_views):
+            ju = iu[n, k]
+            for ty in range(2):
+                v = j + iv[n, k] + ty
+                wy = wv0[n, k] if ty == 0 else wv1[n, k]
+                if v < 0 or v >= h or wy == 0:
+                    continue
+                src = images[n, v]
+                for tx in range(2):
+                    weight = wy * (wu0[n, k] if tx == 0 else wu1[n, k])
+                    lo = max(0, -ju - tx)
+                    hi = min(nx, w - ju - tx)
+                    if weight != 0 and hi > lo:
+                        _axpy(row, lo, src, lo + ju + tx, hi - lo, weight)
+
+
+def _float_array(a: np.ndarray) -> np.ndarray:
+    """C-contiguous float32 (float64 kept, for gradient checks)."""
+    a = np.asarray(a)
+    return np.ascontiguousarray(a, dtype=np.float64 if a.dtype == np.float64 else np.float32)
+
+
+def _split_shift(shift_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Integer part and fractional part f ∈ [0, 1) of shifts (px)."""
+    snapped = np.where(np.abs(shift_px - np.round(shift_px)) < _SNAP_PX, np.round(shift_px), shift_px)
+    whole = np.floor(snapped)
+    return whole.astype(np.int64), snapped - whole
+
+
+def recon_grid(geometry: FIMicGeometry, nz: int, bounds_um=DEFAULT_BOUNDS_UM) -> EvalGrid:
+    """Voxel grid of the projector: lateral pitch ``geometry.um_per_px``, ``nz`` slices.
+
+    Laterally the grid holds the fewest voxels of that pitch that cover
+    ``bounds_um`` (centred on the box); along z it spans the box in ``nz``
+    slices of pitch (z1 − z0)/nz.
+    """
+    if isinstance(nz, bool) or not isinstance(nz, (int, np.integer)) or nz < 1:
+        raise ParameterError(f"the reconstruction needs nz ≥ 1 slices (an integer), not {nz!r}")
+    s = geometry.um_per_px
+    lateral = []
+    for lo, hi in bounds_um[:2]:
+        n = max(1, math.ceil((hi - lo) / s - 1e-6))
+        centre = (lo + hi) / 2
+        lateral.append(((centre - n * s / 2, centre + n * s / 2), n))
+    (bx, nx), (by, ny) = lateral
+    return EvalGrid(shape=(int(nz), ny, nx), bounds_um=(bx, by, tuple(bounds_um[2])))
+
+
+class ShiftAddProjector:
+    """Linear map A from a volume (nz, ny, nx) to the EIs (n_views, h, w) of a FIMic.
+
+    Parameters
+    ----------
+    geometry
+        Calibration (binned or not); ``geometry.used_views`` gives the views
+        and their order, ``geometry.ei_size_px`` the EI size h = w.
+    nz
+        Number of reconstruction slices along z.
+    bounds_um
+        Measurement box ((x0, x1), (y0, y1), (z0, z1)) in µm.
+    psf_sigma_px
+        Standard deviation of an optional Gaussian blur of the projections,
+        in EI pixels (0: none).
+    """
+
+    def __init__(
+        self,
+        geometry: FIMicGeometry,
+        nz: int,
+        *,
+        bounds_um=DEFAULT_BOUNDS_UM,
+        psf_sigma_px: float = 0.0,
+    ) -> None:
+        if not (math.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
+            raise ParameterError(f"psf_sigma_px must be a finite number ≥ 0 px, not {psf_sigma_px!r}")
+        self.geometry = geometry
+        self.grid = recon_grid(geometry, nz, bounds_um)
+        self.psf_sigma_px = float(psf_sigma_px)
+        self.views = geometry.used_views
+        h = w = geometry.ei_size_px
+        self.image_shape = (len(self.views), h, w)
+        self.shape = self.grid.shape
+        x0, y0 = self.grid.axis_um("x")[0], self.grid.axis_um("y")[0]
+        z = self.grid.axis_um("z")
+        corner = np.stack([np.full_like(z, x0), np.full_like(z, y0), z], axis=-1)
+        cu, cv = zip(*(geometry.project_ei(corner, view) for view in self.views))
+        # EI position (px) of voxel (i, j) of slice k in view n: (i + cu[n, k], j + cv[n, k]).
+        self.shift_u_px = np.array(cu)
+        self.shift_v_px = np.array(cv)
+        self._iu, self._fu = _split_shift(self.shift_u_px)
+        self._iv, self._fv = _split_shift(self.shift_v_px)
+        self._weights: dict[np.dtype, tuple[np.ndarray, ...]] = {}
+
+    # ------------------------------------------------------------ plumbing
+    @property
+    def n_views(self) -> int:
+        return self.image_shape[0]
+
+    def _taps(self, dtype: np.dtype, index: int | None) -> tuple[np.ndarray, ...]:
+        """Kernel arguments (iu, wu0, wu1, iv, wv0, wv1) in ``dtype``, all views or one."""
+        dtype = np.dtype(dtype)
+        if dtype not in self._weights:
+            fu, fv = self._fu.astype(dtype), self._fv.astype(dtype)
+            self._weights[dtype] = (self._iu, 1 - fu, fu, self._iv, 1 - fv, fv)
+        taps = self._weights[dtype]
+        if index is None:
+            return taps
+        if not 0 <= index < self.n_views:
+            raise BenchError(f"view index {index} is out of range 0..{self.n_views - 1}")
+        return tuple(np.ascontiguousarray(t[index : index + 1]) for t in taps)
+
+    def _check(self, array: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
+        array = _float_array(array)
+        if array.shape != shape:
+            raise BenchError(f"{what} has shape {array.shape}; this projector expects {shape}")
+        return array
+
+    def _blur(self, images: np.ndarray) -> np.ndarray:
+        """The PSF: a Gaussian of σ = ``psf_sigma_px`` over the last two axes, zero padded."""
+        if self.psf_sigma_px == 0:
+            return images
+        sigma = (0,) * (images.ndim - 2) + (self.psf_sigma_px, self.psf_sigma_px)
+        return gaussian_filter(images, sigma=sigma, mode="constant", cval=0.0)
+
+    # ------------------------------------------------------------ operator
+    def forward(self, volume: np.ndarray) -> np.ndarray:
+        """A·x: EIs (n_views, h, w) of a volume (nz, ny, nx), float32."""
+        volume = self._check(volume, self.shape, "volume")
+        out = np.empty(self.image_shape, dtype=volume.dtype)
+        _forward_kernel(volume, *self._taps(volume.dtype, None), out)
+        return self._blur(out)
+
+    def adjoint(self, images: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+        """Aᵀ·y: back-projection of EIs (n_views, h, w) into a volume (nz, ny, nx).
+
+        ``out``, a C-contiguous array of the volume's shape and the images'
+        dtype, is overwritten and returned (saves an allocation per call).
+        """
+        images = self._blur(self._check(images, self.image_shape, "images"))
+        out = self._out(out, images.dtype)
+        _adjoint_kernel(images, *self._taps(images.dtype, None), out)
+        return out
+
+    def forward_view(self, volume: np.ndarray, index: int) -> np.ndarray:
+        """A_n·x: the EI (h, w) of view ``index`` (position in ``geometry.used_views``)."""
+        volume = self._check(volume, self.shape, "volume")
+        out = np.empty((1, *self.image_shape[1:]), dtype=volume.dtype)
+        _forward_kernel(volume, *self._taps(volume.dtype, index), out)
+        return self._blur(out[0])
+
+    def adjoint_view(self, image: np.ndarray, index: int, *, out: np.ndarray | None = None) -> np.ndarray:
+        """A_nᵀ·y: back-projection of the EI (h, w) of view ``index`` into a volume."""
+        image = self._blur(self._check(image, self.image_shape[1:], "image"))
+        out = self._out(out, image.dtype)
+        _adjoint_kernel(image[None], *self._taps(image.dtype, index), out)
+        return out
+
+    def _out(self, out: np.ndarray | None, dtype: np.dtype) -> np.ndarray:
+        if out is None:
+            return np.empty(self.shape, dtype=dtype)
+        if out.shape != self.shape or out.dtype != dtype or not out.flags.c_contiguous:
+            raise BenchError(f"out must be a C-contiguous {np.dtype(dtype)} array of shape {self.shape}")
+        return out
+
+    # ------------------------------------------------------------ sensitivities
+    @cached_property
+    def ones_forward(self) -> np.ndarray:
+        """A·1 (n_views, h, w): how much unit volume each pixel sees (read-only)."""
+        images = self.forward(np.ones(self.shape, dtype=np.float32))
+        images.flags.writeable = False
+        return images
+
+    @cached_property
+    def ones_adjoint(self) -> np.ndarray:
+        """Aᵀ·1 (nz, ny, nx): total weight of every voxel over all views (read-only)."""
+        volume = self.adjoint(np.ones(self.image_shape, dtype=np.float32))
+        volume.flags.writeable = False
+        return volume
+
+    def view_ones_forward(self, index: int) -> np.ndarray:
+        """A_n·1 (h, w) of view ``index`` (read-only)."""
+        return self.ones_forward[index]
+
+    def view_sensitivity(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Factors (r (nz, ny), c (nz, nx)) with A_nᵀ·1 = r[:, :, None]·c[:, None, :].
+
+        The unit image of a view (blurred by the PSF: a separable Gaussian of
+        a separable image) is an outer product of two profiles, and so is its
+        back-projection in every slice: the per-view sensitivity needs
+        O(nz·(nx + ny)) memory instead of a volume.
+        """
+        iu, wu0, wu1, iv, wv0, wv1 = self._taps(np.float64, index)
+        h, w = self.image_shape[1:]
+        nz, ny, nx = self.shape
+        rows = self._blur_profile(h)
+        cols = self._blur_profile(w)
+        return (
+            _back_project_profile(rows, iv[0], wv0[0], wv1[0], ny).astype(np.float32),
+            _back_project_profile(cols, iu[0], wu0[0], wu1[0], nx).astype(np.float32),
+        )
+
+    def view_ones_adjoint(self, index: int) -> np.ndarray:
+        """A_nᵀ·1 (nz, ny, nx) of view ``index``."""
+        r, c = self.view_sensitivity(index)
+        return r[:, :, None] * c[:, None, :]
+
+    def _blur_profile(self, n: int) -> np.ndarray:
+        ones = np.ones(n)
+        if self.psf_sigma_px == 0:
+            return ones
+        return gaussian_filter1d(ones, self.psf_sigma_px, mode="constant", cval=0.0)
+
+    # ------------------------------------------------------------ other forms
+    def system_matrix(self, dtype: np.dtype = np.float32) -> scipy.sparse.csr_matrix:
+        """A as a sparse matrix (n_views·h·w, nz·ny·nx) from the same bilinear weights (no PSF)."""
+        if self.psf_sigma_px:
+            raise BenchError("system_matrix holds the geometric weights only; build it with psf_sigma_px=0")
+        n_views, h, w = self.image_shape
+        nz, ny, nx = self.shape
+        k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+        columns = ((k * ny + j) * nx + i).ravel()
+        blocks = []
+        iu, wu0, wu1, iv, wv0, wv1 = self._taps(dtype, None)
+        for n in range(n_views):
+            rows, cols, data = [], [], []
+            for ty, wv in enumerate((wv0[n], wv1[n])):
+                for tx, wu in enumerate((wu0[n], wu1[n])):
+                    v = (j + iv[n][k] + ty).ravel()
+                    u = (i + iu[n][k] + tx).ravel()
+                    weight = (wv[k] * wu[k]).ravel()
+                    keep = (v >= 0) & (v < h) & (u >= 0) & (u < w) & (weight != 0)
+                    rows.append(v[keep] * w + u[keep])
+                    cols.append(columns[keep])
+                    data.append(weight[keep])
+            blocks.append(
+                scipy.sparse.csr_matrix(
+                    (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                    shape=(h * w, nz * ny * nx),
+                )
+            )
+        return scipy.sparse.vstack(blocks, format="csr")
+
+    def project_torch(self, volume: torch.Tensor) -> torch.Tensor:
+        """A·x for a torch tensor (nz, ny, nx); gradients flow back through Aᵀ."""
+        return _Projection.apply(volume, self)
+
+
+def _back_project_profile(profile: np.ndarray, shift: np.ndarray, w0: np.ndarray, w1: np.ndarray, n: int) -> np.ndarray:
+    """out[k, j] = w0[k]·profile[j + shift[k]] + w1[k]·profile[j + shift[k] + 1] (zero outside)."""
+    padded = np.concatenate([profile, [0.0]])
+    out = np.zeros((len(shift), n))
+    for tap, weight in enumerate((w0, w1)):
+        index = np.arange(n)[None, :] + shift[:, None] + tap
+        inside = (index >= 0) & (index < len(profile))
+        out += weight[:, None] * padded[np.where(inside, index, -1)]
+    return out
+
+
+class _Projection(torch.autograd.Function):
+    """Autograd wrapper: forward A·x, backward Aᵀ·grad (CPU numpy kernels, any torch device)."""
+
+    @staticmethod
+    def forward(ctx, volume: torch.Tensor, projector: ShiftAddProjector) -> torch.Tensor:
+        ctx.projector = projector
+        images = projector.forward(volume.detach().cpu().numpy())
+        return torch.from_numpy(images).to(volume.device)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        volume = ctx.projector.adjoint(grad.detach().cpu().numpy())
+        return torch.from_numpy(volume).to(grad.device), None

@@ -1,0 +1,70 @@
+"""MART: multiplicative algebraic reconstruction, the Tomo-PIV standard.
+
+Per view block n (Elsinga et al. 2006; Herman & Lent 1976)::
+
+    x ← x · exp(μ · A_nᵀ log(b_n / A_n x))
+
+The bilinear weights of the shift-and-add projector sum to 1 per voxel and
+view, so A_nᵀ log(·) is the weighted mean log ratio of the voxel's pixels.
+Start (MLOS-style): a uniform volume carrying the measured total intensity,
+with every voxel seen by a zero pixel in any view set to 0. Ratios are
+guarded by ε = 10⁻⁶·max(b) in numerator and denominator, so
+A_nᵀ log(·) ≤ ln(1 + max(b)/ε) ≈ 13.8 and the exponential never overflows.
+
+References
+----------
+G. E. Elsinga et al., "Tomographic particle image velocimetry", Exp. Fluids 41 (2006).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
+from bench.projector import ShiftAddProjector
+
+_EPS_OF_PEAK = 1e-6
+
+
+@dataclass(frozen=True)
+class MARTParams(ClassicalParams):
+    """MART settings; μ = 1 and a handful of sweeps as in Elsinga et al. (2006)."""
+
+    iterations: int = 10
+    """Sweeps over all views per instant."""
+    relaxation: float = 1.0
+    """MART exponent μ, in (0, 1]."""
+    eval_every: int = 1
+    """Score against the ground truth every this many iterations."""
+
+    relaxation_bound: ClassVar[tuple[float, bool]] = (1.0, True)
+
+
+class MART(ClassicalMethod):
+    name = "mart"
+    description = "Multiplicative ART per view block with MLOS start (Tomo-PIV standard)"
+    Params = MARTParams
+    profiles = {"quick": {"iterations": 5}, "paper": {}}
+
+    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
+        touched = projector.adjoint((images <= 0).astype(np.float32)) > 0
+        seen = projector.ones_adjoint > 0
+        volume = np.where(seen & ~touched, uniform_level(projector, images), 0).astype(np.float32)
+        peak = float(images.max())
+        eps = np.float32(_EPS_OF_PEAK * peak if peak > 0 else 1.0)
+        return volume, {"eps": eps, "buffer": np.empty(projector.shape, dtype=np.float32)}
+
+    def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: dict) -> np.ndarray:
+        eps, buffer = state["eps"], state["buffer"]
+        mu = np.float32(self.params.relaxation)
+        for n in range(projector.n_views):
+            log_ratio = np.log((images[n] + eps) / (projector.forward_view(volume, n) + eps))
+            projector.adjoint_view(log_ratio, n, out=buffer)
+            # numpy's exp is SIMD-vectorised; numba's calls libm per element (3× slower here).
+            np.multiply(buffer, mu, out=buffer)
+            np.exp(buffer, out=buffer)
+            np.multiply(volume, buffer, out=volume)
+        return volume

@@ -1,0 +1,81 @@
+"""RLD: Richardson-Lucy deconvolution, i.e. ML-EM for Poisson data.
+
+All views at once (Richardson 1972; Lucy 1974; Shepp & Vardi 1982)::
+
+    x ← x · (Aᵀ(b / A x) / Aᵀ·1)^λ
+
+λ = 1 is the classical multiplicative update (monotone in the Poisson
+likelihood); the projector may include a Gaussian PSF of σ = ``psf_sigma_px``
+EI pixels in A and Aᵀ. Start: a uniform volume carrying the measured total
+intensity; voxels no view sees are 0. Pixels with A x = 0 contribute no
+ratio (every voxel behind them is already 0).
+
+References
+----------
+L. A. Shepp and Y. Vardi, "Maximum likelihood reconstruction for emission
+tomography", IEEE Trans. Med. Imaging 1 (1982).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
+from bench.errors import ParameterError
+from bench.projector import ShiftAddProjector
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _multiplicative_update(volume, back, inv_sensitivity, lam):  # pragma: no cover - compiled
+    """volume ← volume · (back · inv_sensitivity)^λ, elementwise over flat arrays."""
+    for i in prange(volume.size):
+        factor = back[i] * inv_sensitivity[i]
+        volume[i] *= factor if lam == 1 else factor ** lam
+
+
+@dataclass(frozen=True)
+class RLDParams(ClassicalParams):
+    """RLD settings; ML-EM converges slowly, so it takes more sweeps than MART/SART."""
+
+    iterations: int = 50
+    """Multiplicative updates over all views per instant."""
+    relaxation: float = 1.0
+    """Exponent λ of the update factor, in (0, 2); 1 is plain ML-EM."""
+    eval_every: int = 5
+    """Score against the ground truth every this many iterations."""
+    psf_sigma_px: float = 0.0
+    """Gaussian PSF of the forward model, σ in EI px (0: none)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (math.isfinite(self.psf_sigma_px) and self.psf_sigma_px >= 0):
+            raise ParameterError(f"psf_sigma_px must be a finite number ≥ 0 px, not {self.psf_sigma_px}")
+
+
+class RLD(ClassicalMethod):
+    name = "rld"
+    description = "Richardson-Lucy / ML-EM over all views, optional Gaussian PSF"
+    Params = RLDParams
+    profiles = {"quick": {"iterations": 20}, "paper": {}}
+
+    @property
+    def psf_sigma_px(self) -> float:
+        return self.params.psf_sigma_px
+
+    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
+        sensitivity = projector.ones_adjoint
+        volume = np.where(sensitivity > 0, uniform_level(projector, images), 0).astype(np.float32)
+        inv = np.divide(1, sensitivity, out=np.zeros(projector.shape, dtype=np.float32), where=sensitivity > 0)
+        return volume, {"inv_sensitivity": inv, "buffer": np.empty(projector.shape, dtype=np.float32)}
+
+    def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: dict) -> np.ndarray:
+        estimate = projector.forward(volume)
+        ratio = np.divide(images, estimate, out=np.zeros_like(estimate), where=estimate > 0)
+        back = projector.adjoint(ratio, out=state["buffer"])
+        lam = np.float32(self.params.relaxation)
+        _multiplicative_update(volume.reshape(-1), back.reshape(-1), state["inv_sensitivity"].reshape(-1), lam)
+        return volume

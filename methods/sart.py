@@ -1,0 +1,86 @@
+"""SART: simultaneous algebraic reconstruction, one view block at a time.
+
+Per view block n (Andersen & Kak 1984)::
+
+    x ← max(0, x + λ · A_nᵀ((b_n − A_n x) / A_n·1) / A_nᵀ·1)
+
+Pixels that see no voxel (A_n·1 = 0) and voxels the view does not see
+(A_nᵀ·1 = 0) are left out. The per-view sensitivity A_nᵀ·1 is separable in
+every slice (:meth:`ShiftAddProjector.view_sensitivity`), so it costs no
+volume per view. Start: a uniform volume carrying the measured total
+intensity (0 where no view looks).
+
+References
+----------
+A. H. Andersen and A. C. Kak, "Simultaneous algebraic reconstruction technique
+(SART)", Ultrasonic Imaging 6 (1984).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
+from bench.projector import ShiftAddProjector
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _sart_update(volume, back, rows, cols, lam):  # pragma: no cover - compiled
+    """volume ← max(0, volume + λ·back / (rows[k, j]·cols[k, i])) where the sensitivity is > 0."""
+    nz, ny, nx = volume.shape
+    zero = volume.dtype.type(0)
+    for k in prange(nz):
+        for j in range(ny):
+            r = rows[k, j]
+            if r == 0:
+                continue
+            for i in range(nx):
+                s = r * cols[k, i]
+                if s > 0:
+                    volume[k, j, i] = max(zero, volume[k, j, i] + lam * back[k, j, i] / s)
+
+
+@dataclass(frozen=True)
+class SARTParams(ClassicalParams):
+    """SART settings; λ ∈ (0, 2) converges, λ = 1 with a few tens of sweeps is common."""
+
+    iterations: int = 20
+    """Sweeps over all views per instant."""
+    relaxation: float = 1.0
+    """SART step λ, in (0, 2)."""
+    eval_every: int = 2
+    """Score against the ground truth every this many iterations."""
+
+
+class SART(ClassicalMethod):
+    name = "sart"
+    description = "Simultaneous ART per view block, non-negative (Andersen & Kak 1984)"
+    Params = SARTParams
+    profiles = {"quick": {"iterations": 8}, "paper": {}}
+
+    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
+        seen = projector.ones_adjoint > 0
+        volume = np.where(seen, uniform_level(projector, images), 0).astype(np.float32)
+        inv_rows = []
+        for n in range(projector.n_views):
+            weight = projector.view_ones_forward(n)
+            inv_rows.append(np.divide(1, weight, out=np.zeros_like(weight), where=weight > 0))
+        state = {
+            "inv_ray_weight": inv_rows,
+            "sensitivity": [projector.view_sensitivity(n) for n in range(projector.n_views)],
+            "buffer": np.empty(projector.shape, dtype=np.float32),
+        }
+        return volume, state
+
+    def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: dict) -> np.ndarray:
+        buffer = state["buffer"]
+        lam = np.float32(self.params.relaxation)
+        for n in range(projector.n_views):
+            residual = (images[n] - projector.forward_view(volume, n)) * state["inv_ray_weight"][n]
+            projector.adjoint_view(residual, n, out=buffer)
+            rows, cols = state["sensitivity"][n]
+            _sart_update(volume, buffer, rows, cols, lam)
+        return volume

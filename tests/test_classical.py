@@ -1,0 +1,211 @@
+"""MART, SART and RLD on a small beamlet phantom with exact projections."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.classical import ClassicalParams, resample, uniform_level, volume_scores
+from bench.errors import DatasetError, ParameterError
+from bench.geometry import FIMicGeometry
+from bench.problem import EvalGrid, Problem
+from bench.projector import ShiftAddProjector
+from bench.registry import default_registry
+
+GEOMETRY = FIMicGeometry.default().binned(8).subset([1, 3, 6, 8, 10, 12, 14, 17, 19])
+NZ = 11
+# The eval grid differs from the reconstruction grid (57 × 57 × 11), so resampling is exercised.
+EVAL_GRID = EvalGrid(shape=(13, 41, 43))
+METHODS = ["mart", "sart", "rld"]
+
+
+def _beamlets(points_um: np.ndarray, shift_x_um: float = 0.0) -> np.ndarray:
+    """3 × 2 Gaussian beamlets along z (DESIGN.md §3: 500 µm apart, FWHM 90 µm), cut below 1e-3."""
+    sigma = 90.0 / 2.3548
+    field = np.zeros(points_um.shape[:-1])
+    for cx in (-500.0, 0.0, 500.0):
+        for cy in (-250.0, 250.0):
+            d2 = (points_um[..., 0] - cx - shift_x_um) ** 2 + (points_um[..., 1] - cy) ** 2
+            field += np.exp(-d2 / (2 * sigma**2))
+    field[field < 1e-3] = 0
+    return field.astype(np.float32)
+
+
+def _problem(shifts_um=(0.0,), psf_sigma_px: float = 0.0) -> tuple[Problem, ShiftAddProjector, np.ndarray]:
+    projector = ShiftAddProjector(GEOMETRY, NZ, psf_sigma_px=psf_sigma_px)
+    phantoms = np.stack([_beamlets(projector.grid.points_um(), s) for s in shifts_um])
+    images = np.stack([projector.forward(p) for p in phantoms])
+    truth = np.stack([_beamlets(EVAL_GRID.points_um(), s) for s in shifts_um])
+    problem = Problem("beamlets", GEOMETRY, images, np.arange(len(shifts_um)) * 0.1, EVAL_GRID, ground_truth=truth)
+    return problem, projector, phantoms
+
+
+def _method(name: str, **overrides):
+    cls = default_registry().get("methods", name)
+    return cls(cls.make_params("quick", {"nz": NZ, **overrides}))
+
+
+def _nrmse(volume: np.ndarray, truth: np.ndarray) -> float:
+    """RMSE / range of the truth, in the truth's own intensity scale."""
+    return float(np.sqrt(np.mean((volume - truth) ** 2)) / (truth.max() - truth.min()))
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return _problem()
+
+
+@pytest.fixture(scope="module")
+def results(problem):
+    return {name: _method(name, iterations=12, eval_every=4).reconstruct(problem[0]) for name in METHODS}
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_recovers_the_phantom_better_than_the_uniform_start(problem, results, name):
+    prob, projector, _ = problem
+    reconstruction = results[name]
+    assert reconstruction.volumes.shape == (1, *EVAL_GRID.shape)
+    truth = prob.ground_truth[0]
+    uniform = resample(np.full(projector.shape, uniform_level(projector, prob.images[0]), np.float32),
+                       projector.grid, EVAL_GRID)
+    assert _nrmse(reconstruction.volumes[0], truth) < 0.25 * _nrmse(uniform, truth)
+    scores = reconstruction.history.dropna(subset=["ssim"])
+    assert scores.iteration.tolist() == [0, 4, 8, 12]
+    assert scores.ssim.iloc[-1] > 0.95 and scores.ssim.iloc[-1] > scores.ssim.iloc[0]
+    assert scores.nrmse.iloc[-1] < 0.5 * scores.nrmse.iloc[0]
+
+
+@pytest.mark.parametrize("name", ["sart", "rld"])
+def test_residual_decreases_monotonically_on_consistent_data(results, name):
+    residual = results[name].history.residual.to_numpy()
+    assert np.all(np.diff(residual) <= 0)
+    assert residual[-1] < 0.05 * residual[0]
+
+
+def test_history_is_tidy(results):
+    for name, reconstruction in results.items():
+        history = reconstruction.history
+        assert list(history.columns) == ["instant", "iteration", "wall_s", "residual", "ssim", "nrmse"]
+        assert history.iteration.tolist() == list(range(13))
+        assert np.all(np.diff(history.wall_s) >= 0)
+        assert reconstruction.iterations == 12
+        assert reconstruction.info["recon_shape"] == [NZ, 57, 57]
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_outputs_are_non_negative_on_noisy_data(problem, name):
+    prob, _, _ = problem
+    rng = np.random.default_rng(2)
+    noisy = np.clip(prob.images + rng.normal(0, 0.05 * prob.images.max(), prob.images.shape), 0, None)
+    noisy_problem = Problem("noisy", GEOMETRY, noisy.astype(np.float32), prob.times_s, EVAL_GRID)
+    reconstruction = _method(name, iterations=4).reconstruct(noisy_problem)
+    assert reconstruction.volumes.min() >= 0
+    assert np.isfinite(reconstruction.volumes).all()
+    assert reconstruction.history[["ssim", "nrmse"]].isna().all().all()  # no ground truth
+
+
+def test_instants_are_reconstructed_independently():
+    prob, _, _ = _problem(shifts_um=(0.0, 40.0))
+    calls = []
+    reconstruction = _method("sart", iterations=3).reconstruct(prob, progress=lambda d, t: calls.append((d, t)))
+    assert calls == [(d, 6) for d in range(1, 7)]
+    assert reconstruction.history.groupby("instant").size().tolist() == [4, 4]
+    for instant in range(2):
+        truth = prob.ground_truth[instant]
+        other = prob.ground_truth[1 - instant]
+        volume = reconstruction.volumes[instant]
+        assert _nrmse(volume, truth) < _nrmse(volume, other)
+
+
+def test_rld_with_the_psf_of_the_data_deblurs():
+    """Blurred EIs: modelling the PSF restores the beamlet peak; ignoring it leaves the blur."""
+    prob, _, _ = _problem(psf_sigma_px=1.0)
+    with_psf = _method("rld", iterations=15, psf_sigma_px=1.0).reconstruct(prob)
+    without = _method("rld", iterations=15).reconstruct(prob)
+    assert with_psf.info["psf_sigma_px"] == 1.0
+    truth = prob.ground_truth[0]
+    assert _nrmse(with_psf.volumes[0], truth) < 0.5 * _nrmse(without.volumes[0], truth)
+    assert abs(with_psf.volumes.max() - truth.max()) < 0.5 * abs(without.volumes.max() - truth.max())
+
+
+def test_time_budget_stops_early(problem):
+    reconstruction = _method("rld", iterations=50, time_budget_s=1e-9).reconstruct(problem[0])
+    assert reconstruction.iterations == 1
+    assert reconstruction.info["stopped_by_time_budget"] == [True]
+    assert reconstruction.history.iteration.tolist() == [0, 1]
+    assert np.isfinite(reconstruction.history.ssim.iloc[-1])  # the last state is always scored
+
+
+def test_mart_start_zeroes_voxels_behind_dark_pixels(problem):
+    prob, projector, phantoms = problem
+    mart = _method("mart")
+    start, _ = mart.start(projector, prob.images[0])
+    dark = projector.adjoint((prob.images[0] <= 0).astype(np.float32)) > 0
+    assert np.all(start[dark] == 0) and np.all(start[~dark & (projector.ones_adjoint > 0)] > 0)
+    assert np.all(phantoms[0][dark] == 0)  # MLOS removes only voxels that must be empty
+
+
+def test_images_that_do_not_match_the_geometry_are_refused(problem):
+    prob, _, _ = problem
+    wrong = Problem("wrong", FIMicGeometry.default().binned(4).subset(GEOMETRY.view_numbers),
+                    prob.images, prob.times_s, EVAL_GRID)
+    with pytest.raises(DatasetError, match="bin"):
+        _method("sart").reconstruct(wrong)
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [
+        ("mart", {"iterations": 0}),
+        ("mart", {"relaxation": -0.5}),
+        ("mart", {"relaxation": 1.5}),
+        ("sart", {"relaxation": 2.0}),
+        ("sart", {"eval_every": 0}),
+        ("sart", {"nz": 0}),
+        ("rld", {"time_budget_s": 0}),
+        ("rld", {"psf_sigma_px": -1}),
+        ("rld", {"relaxation": float("nan")}),
+        ("rld", {"iterations": "many"}),
+        ("rld", {"unknown": 1}),
+    ],
+)
+def test_bad_parameters_raise(name, overrides):
+    cls = default_registry().get("methods", name)
+    with pytest.raises(ParameterError):
+        cls.make_params("paper", overrides)
+
+
+def test_params_profiles_and_registration():
+    registry = default_registry()
+    for name in METHODS:
+        cls = registry.get("methods", name)
+        assert cls.name == name and cls.description
+        assert issubclass(cls.Params, ClassicalParams)
+        for profile in ("quick", "paper"):
+            params = cls.make_params(profile)
+            assert params.iterations >= 1 and params.nz is None
+        assert cls.make_params("quick").iterations < cls.make_params("paper").iterations
+
+
+def test_resample_is_exact_for_a_linear_field():
+    source = EvalGrid(shape=(9, 12, 10), bounds_um=((-100.0, 100.0), (-60.0, 60.0), (-90.0, 90.0)))
+    target = EvalGrid(shape=(5, 7, 6), bounds_um=((-70.0, 70.0), (-40.0, 40.0), (-60.0, 60.0)))
+
+    def field(points):
+        return 2.0 + 0.01 * points[..., 0] - 0.02 * points[..., 1] + 0.03 * points[..., 2]
+
+    resampled = resample(field(source.points_um()), source, target)
+    np.testing.assert_allclose(resampled, field(target.points_um()), rtol=1e-5)
+    np.testing.assert_array_equal(resample(field(source.points_um()), source, source),
+                                  field(source.points_um()).astype(np.float32))
+    far = EvalGrid(shape=(2, 2, 2), bounds_um=((500.0, 600.0), (500.0, 600.0), (500.0, 600.0)))
+    assert np.all(resample(field(source.points_um()), source, far) == 0)
+
+
+def test_volume_scores_are_invariant_to_gain_and_offset():
+    rng = np.random.default_rng(4)
+    truth = rng.random((12, 14, 16))
+    assert volume_scores(truth, truth) == pytest.approx({"ssim": 1.0, "nrmse": 0.0})
+    noisy = truth + 0.1 * rng.random(truth.shape)
+    assert volume_scores(3 * noisy + 1, truth) == pytest.approx(volume_scores(noisy, truth))
+    assert volume_scores(noisy, truth)["ssim"] < 1
