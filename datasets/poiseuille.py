@@ -1,0 +1,39 @@
+"""Six beamlets displaced by plane Poiseuille flow (thesis §3.2.2, Eq. 3.4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from bench.dataset_store import write_synthetic
+from bench.flows import PoiseuilleFlow
+from bench.plugins import Dataset
+from bench.synthesis import SynthesisParams, SyntheticCase
+
+
+@dataclass(frozen=True)
+class PoiseuilleParams(SynthesisParams):
+    """Sampling, beamlets and ground truth (see SynthesisParams) plus the laminar flow."""
+
+    times_s: tuple[float, ...] = (0.0, 0.1)  # thesis: t₁ = 0.1 s
+    u_max_um_s: float = 400.0  # centreline velocity, thesis: 0.4 mm/s
+    channel_height_um: float = 1800.0  # H, walls at z = ±H/2
+    rk4_step_s: float = 0.1  # one step is exact: u is constant along every path line
+
+
+class Poiseuille(Dataset):
+    name = "poiseuille"
+    description = "6 Gaussian beamlets in laminar channel flow u(z) = u_max[1 − (2z/H)²], t = 0 and 0.1 s"
+    Params = PoiseuilleParams
+    profiles = {"quick": {"grid": 64}, "paper": {}}
+
+    def flow(self, params: PoiseuilleParams) -> PoiseuilleFlow:
+        return PoiseuilleFlow(u_max_um_s=params.u_max_um_s, height_um=params.channel_height_um)
+
+    def case(self, params: PoiseuilleParams) -> SyntheticCase:
+        return SyntheticCase(params, tuple(params.times_s), self.flow(params), params.rk4_step_s,
+                             {"kind": "poiseuille", "u_max_um_s": params.u_max_um_s,
+                              "channel_height_um": params.channel_height_um})
+
+    def build(self, params: PoiseuilleParams, out_dir: Path, *, progress: bool = True) -> None:
+        write_synthetic(self.name, self.description, self.case(params), out_dir, progress=progress)

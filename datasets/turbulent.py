@@ -1,0 +1,69 @@
+"""Six beamlets in a near-wall turbulent channel flow at Re_τ = 5200 (thesis §3.2.2, Table 3.3).
+
+The thesis advected the beamlets through JHTDB channel5200; offline, a
+synthetic solenoidal field with the Lee & Moser statistics stands in for it
+(:class:`bench.flows.SyntheticChannelFlow`). Set ``velocity_file`` to a
+gridded cutout (.npz/.h5: x, y, z in µm, u, v, w in µm/s on [z, y, x]; x
+streamwise, y spanwise, z wall-normal with the wall at ``wall_z_um``) to
+use real DNS data instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from bench.dataset_store import write_synthetic
+from bench.flows import Flow, GriddedFlow, SyntheticChannelFlow
+from bench.plugins import Dataset
+from bench.synthesis import SynthesisParams, SyntheticCase
+
+
+@dataclass(frozen=True)
+class TurbulentParams(SynthesisParams):
+    """Sampling, beamlets and ground truth (see SynthesisParams) plus the channel flow."""
+
+    map_stride: int = 4  # exact inverse map every 4th voxel in x, y (24 µm at 256³): < 0.3 % of peak error
+    times_convective: tuple[float, ...] = (0.0, 0.026)  # instants in δ/U_b (thesis)
+    dt_convective: float = 0.00325  # RK4 step in δ/U_b (thesis: 8 steps to 0.026)
+    re_tau: float = 5200.0
+    half_height_um: float = 9000.0  # δ: the box is the lower 10 % of an 18 mm channel
+    nu_m2_s: float = 1.0e-6  # water at 20 °C
+    wall_z_um: float = -900.0  # wall distance y_w = z − wall_z
+    flow_seed: int = 0  # random modes of the synthetic field
+    modes_per_axis: int = 4  # wavenumbers per axis and mode family
+    convection_plus: float = 10.0  # convection velocity of the fluctuations, u_τ units
+    velocity_file: str = ""  # gridded velocity cutout replacing the synthetic field
+
+
+class Turbulent(Dataset):
+    name = "turbulent"
+    description = "6 Gaussian beamlets in a synthetic near-wall channel flow, Re_tau 5200, t = 0 and 0.026 δ/U_b"
+    Params = TurbulentParams
+    profiles = {"quick": {"grid": 64, "map_stride": 1}, "paper": {}}
+
+    def channel(self, params: TurbulentParams) -> SyntheticChannelFlow:
+        """The synthetic field (also the source of the scales when a cutout is used)."""
+        return SyntheticChannelFlow(seed=params.flow_seed, re_tau=params.re_tau, half_height_um=params.half_height_um,
+                                    nu_m2_s=params.nu_m2_s, wall_z_um=params.wall_z_um,
+                                    modes_per_axis=params.modes_per_axis, convection_plus=params.convection_plus)
+
+    def flow(self, params: TurbulentParams) -> Flow:
+        return GriddedFlow.load(params.velocity_file) if params.velocity_file else self.channel(params)
+
+    def case(self, params: TurbulentParams) -> SyntheticCase:
+        channel = self.channel(params)
+        unit = channel.convective_time_s
+        info = {
+            "kind": "gridded cutout" if params.velocity_file else "synthetic channel",
+            "convective_time_s": unit,
+            "friction_velocity_um_s": channel.friction_velocity_um_s,
+            "bulk_velocity_um_s": channel.bulk_velocity_um_s,
+            "viscous_length_um": channel.viscous_length_um,
+            "times_convective": list(params.times_convective),
+        }
+        return SyntheticCase(params, tuple(t * unit for t in params.times_convective), self.flow(params),
+                             params.dt_convective * unit, info)
+
+    def build(self, params: TurbulentParams, out_dir: Path, *, progress: bool = True) -> None:
+        write_synthetic(self.name, self.description, self.case(params), out_dir, progress=progress)

@@ -1,0 +1,221 @@
+"""Flows and RK4 advection: analytic solutions, solenoidality, Lee & Moser statistics, gridded cutouts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from bench.errors import DatasetError
+from bench.flows import (
+    GriddedFlow,
+    PoiseuilleFlow,
+    SyntheticChannelFlow,
+    advect,
+    mean_velocity_plus,
+    rk4_steps,
+)
+
+LEE_MOSER = Path(__file__).resolve().parents[2] / "shared" / "data" / "lee_moser_5200"
+
+
+class SolidBodyRotation:
+    """u = Ω ẑ × r: particles turn by Ω t about the z axis (exact solution)."""
+
+    omega = 2.0  # rad/s
+
+    def velocity_um_s(self, points_um: np.ndarray, t_s: float) -> np.ndarray:
+        p = np.asarray(points_um)
+        return np.column_stack([-self.omega * p[:, 1], self.omega * p[:, 0], np.zeros(len(p))])
+
+
+def _rotated(points: np.ndarray, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.column_stack([c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1], points[:, 2]])
+
+
+def test_rk4_is_fourth_order_on_solid_body_rotation():
+    points = np.array([[100.0, 0.0, 5.0], [0.0, -300.0, 1.0]])
+    exact = _rotated(points, SolidBodyRotation.omega * 1.0)
+    errors = [np.abs(advect(SolidBodyRotation(), points, 0.0, 1.0, max_step_s=1.0 / n) - exact).max()
+              for n in (8, 16)]
+    assert 14.0 < errors[0] / errors[1] < 18.0  # 2⁴ = 16
+    assert errors[1] < 1e-5 * 300.0  # relative to the radius
+
+
+def test_rk4_step_count_is_exact_for_the_thesis_step():
+    assert rk4_steps(0.026, 0.00325) == 8
+    assert rk4_steps(-0.1, 0.1) == 1
+
+
+def test_poiseuille_displacement_is_u_of_z_times_t():
+    flow = PoiseuilleFlow()
+    z = np.linspace(-900.0, 900.0, 13)
+    points = np.column_stack([np.full_like(z, 7.0), np.full_like(z, -250.0), z])
+    moved = advect(flow, points, 0.0, 0.1, max_step_s=0.1)
+    np.testing.assert_allclose(moved[:, 0] - 7.0, 400.0 * (1 - (2 * z / 1800.0) ** 2) * 0.1, atol=1e-9)
+    np.testing.assert_array_equal(moved[:, 1:], points[:, 1:])
+    assert moved[6, 0] - 7.0 == pytest.approx(40.0)  # centreline: 0.4 mm/s × 0.1 s
+
+
+@pytest.fixture(scope="module")
+def channel() -> SyntheticChannelFlow:
+    return SyntheticChannelFlow(seed=3)
+
+
+def _box_points(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-700, 700, n), rng.uniform(-700, 700, n), rng.uniform(-880, 880, n)])
+
+
+@pytest.mark.parametrize("flow_kind", ["channel", "poiseuille"])
+def test_backward_advection_inverts_forward(flow_kind, channel):
+    flow = channel if flow_kind == "channel" else PoiseuilleFlow()
+    t1 = 0.026 * channel.convective_time_s if flow_kind == "channel" else 0.1
+    step = 0.00325 * channel.convective_time_s if flow_kind == "channel" else 0.0125
+    points = _box_points(500)
+    forward = advect(flow, points, 0.0, t1, max_step_s=step)
+    back = advect(flow, forward, t1, 0.0, max_step_s=step)
+    assert np.abs(forward - points).max() > 10.0  # it really moved
+    assert np.abs(back - points).max() < 1e-3  # µm
+
+
+def _divergence(flow, points: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference divergence and Frobenius norm of ∇u, 1/s."""
+    grad = np.empty((len(points), 3, 3))
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        grad[:, :, j] = (flow.velocity_um_s(points + e, 0.0) - flow.velocity_um_s(points - e, 0.0)) / (2 * h)
+    return np.trace(grad, axis1=1, axis2=2), np.linalg.norm(grad, axis=(1, 2))
+
+
+class _RescaledVelocity:
+    """The non-solenoidal alternative: velocity fluctuations times a y-dependent factor."""
+
+    def __init__(self, channel: SyntheticChannelFlow) -> None:
+        self.channel = channel
+
+    def velocity_um_s(self, points_um, t_s):
+        u = self.channel.velocity_um_s(points_um, t_s)
+        y_plus = (points_um[:, 2] + 900.0) / self.channel.viscous_length_um
+        mean = mean_velocity_plus(y_plus) * self.channel.friction_velocity_um_s
+        factor = (1.0 + points_um[:, 2] / 900.0)[:, None]
+        fluct = u - np.column_stack([mean, np.zeros((len(u), 2))])
+        return fluct * factor + np.column_stack([mean, np.zeros((len(u), 2))])
+
+
+def test_channel_flow_is_divergence_free(channel):
+    points = _box_points(400, seed=1)
+    exact = SyntheticChannelFlow(seed=3, single_precision=False)
+    div, grad = _divergence(exact, points, h=1e-3)
+    # Relative to the local velocity gradient, the divergence is rounding noise.
+    assert np.max(np.abs(div) / grad) < 1e-6
+    div32, grad32 = _divergence(channel, points, h=0.5)
+    assert np.max(np.abs(div32) / grad32) < 1e-3  # float32 trigonometry: ~1e-6 relative velocity error
+    bad, bad_grad = _divergence(_RescaledVelocity(exact), points, h=1e-3)
+    assert np.median(np.abs(bad) / bad_grad) > 1e-3  # the test detects a non-solenoidal field
+
+
+def _lee_moser():
+    if not LEE_MOSER.is_dir():
+        pytest.skip(f"Lee & Moser reference data not found at {LEE_MOSER}")
+    mean = np.loadtxt(LEE_MOSER / "LM_Channel_5200_mean_prof.dat", comments="%")
+    stats = np.loadtxt(LEE_MOSER / "LM_Channel_Retau5200_stats.txt")
+    return mean[:, 1], mean[:, 2], stats[:, 0], np.sqrt(stats[:, [12, 16, 20]].clip(0))
+
+
+def test_channel_statistics_follow_lee_moser(channel):
+    y_mean, u_mean, y_stats, rms = _lee_moser()
+    rng = np.random.default_rng(5)
+    n = 20_000
+    scale, u_tau = channel.viscous_length_um, channel.friction_velocity_um_s
+    for y_plus in np.geomspace(1.0, 1000.0, 10):
+        # Plane averages over 200 mm × 200 mm: ≥ 25 of the longest wavelengths (λx⁺ = 4000).
+        points = np.column_stack([rng.uniform(0, 2e5, n), rng.uniform(0, 2e5, n),
+                                  np.full(n, -900.0 + y_plus * scale)])
+        u = channel.velocity_um_s(points, 0.0) / u_tau
+        mean = u[:, 0].mean()
+        fluct_rms = np.sqrt(((u - u.mean(axis=0)) ** 2).mean(axis=0))
+        measured = {"u": fluct_rms[0], "v": fluct_rms[2], "w": fluct_rms[1]}  # z is wall-normal
+        reference = dict(zip("uvw", (np.interp(y_plus, y_stats, rms[:, i]) for i in range(3))))
+        # Mean within 1.5 % (Reichardt fit) and rms within 5 % (fits + sampling) for 1 ≤ y⁺ ≤ 1000.
+        assert mean == pytest.approx(np.interp(y_plus, y_mean, u_mean), rel=0.015), y_plus
+        for c in "uvw":
+            assert measured[c] == pytest.approx(reference[c], rel=0.05), (c, y_plus)
+
+
+def test_channel_scales_follow_the_thesis_mapping(channel):
+    assert channel.viscous_length_um == pytest.approx(9000.0 / 5200.0)  # 1.73 µm (thesis Table 3.3: 1.74)
+    assert channel.bulk_velocity_um_s / channel.friction_velocity_um_s == pytest.approx(24.10, abs=0.01)
+    # Water: u_τ = ν/δ_ν = 0.578 m/s, δ/U_b = 0.646 ms.
+    assert channel.convective_time_s == pytest.approx(6.46e-4, rel=1e-3)
+    y_plus = np.array([0.05, 0.5])
+    np.testing.assert_allclose(mean_velocity_plus(y_plus), y_plus, rtol=0.02)  # viscous sublayer U⁺ = y⁺
+    wall = np.array([[0.0, 0.0, -900.0 - 1e-9], [10.0, 20.0, -950.0]])
+    np.testing.assert_array_equal(channel.velocity_um_s(wall, 0.0), 0.0)  # no slip, nothing below the wall
+
+
+def _linear_cutout(time_resolved: bool):
+    x = np.linspace(-1000.0, 1000.0, 6)
+    y = np.linspace(-800.0, 800.0, 5)
+    z = np.linspace(-950.0, 950.0, 4)
+    t = np.array([0.0, 0.5, 1.0])
+    tt, zz, yy, xx = np.meshgrid(t, z, y, x, indexing="ij")
+    fields = (3.0 + 0.5 * xx - 0.2 * zz + 7.0 * tt, -0.1 * yy + 2.0 * tt, 0.3 * xx + 0.05 * yy)
+    if not time_resolved:
+        fields = tuple(f[0] for f in fields)
+    arrays = {"x": x, "y": y, "z": z, "u": fields[0], "v": fields[1], "w": fields[2]}
+    if time_resolved:
+        arrays["t"] = t
+    return arrays
+
+
+def _linear_truth(points: np.ndarray, t: float) -> np.ndarray:
+    x, y, z = points.T
+    return np.column_stack([3.0 + 0.5 * x - 0.2 * z + 7.0 * t, -0.1 * y + 2.0 * t, 0.3 * x + 0.05 * y])
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".h5"])
+@pytest.mark.parametrize("time_resolved", [False, True])
+def test_gridded_flow_round_trip(tmp_path, suffix, time_resolved):
+    arrays = _linear_cutout(time_resolved)
+    path = tmp_path / f"cutout{suffix}"
+    if suffix == ".npz":
+        np.savez(path, **arrays)
+    else:
+        with h5py.File(path, "w") as f:
+            for k, v in arrays.items():
+                f[k] = v
+    flow = GriddedFlow.load(path)
+    points = _box_points(200, seed=2) * 0.9
+    t = 0.3 if time_resolved else 0.0
+    np.testing.assert_allclose(flow.velocity_um_s(points, t), _linear_truth(points, t), atol=1e-9)
+
+
+def test_gridded_flow_errors(tmp_path):
+    arrays = _linear_cutout(False)
+    with pytest.raises(DatasetError, match="does not exist"):
+        GriddedFlow.load(tmp_path / "missing.npz")
+    missing = {k: v for k, v in arrays.items() if k != "w"}
+    np.savez(tmp_path / "missing_w.npz", **missing)
+    with pytest.raises(DatasetError, match=r"lacks array\(s\) \['w'\]"):
+        GriddedFlow.load(tmp_path / "missing_w.npz")
+    np.savez(tmp_path / "transposed.npz", **{**arrays, "u": arrays["u"].transpose(2, 1, 0)})
+    with pytest.raises(DatasetError, match=r"'u' has shape \(6, 5, 4\); expected \(4, 5, 6\)"):
+        GriddedFlow.load(tmp_path / "transposed.npz")
+    np.savez(tmp_path / "decreasing.npz", **{**arrays, "x": arrays["x"][::-1]})
+    with pytest.raises(DatasetError, match="strictly increasing"):
+        GriddedFlow.load(tmp_path / "decreasing.npz")
+    (tmp_path / "garbage.npz").write_bytes(b"not a zip file")
+    with pytest.raises(DatasetError, match="not a readable"):
+        GriddedFlow.load(tmp_path / "garbage.npz")
+    (tmp_path / "cutout.csv").write_text("x,y\n")
+    with pytest.raises(DatasetError, match="use a .npz or .h5"):
+        GriddedFlow.load(tmp_path / "cutout.csv")
+    flow = GriddedFlow(**{k: arrays[k] for k in ("u", "v", "w")}, x_um=arrays["x"], y_um=arrays["y"],
+                       z_um=arrays["z"])
+    with pytest.raises(DatasetError, match="outside the cutout"):
+        flow.velocity_um_s(np.array([[0.0, 0.0, 2000.0]]), 0.0)
