@@ -29,7 +29,7 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import scipy.io
@@ -37,7 +37,8 @@ import tifffile
 
 from bench.errors import BenchError, DatasetError
 from bench.geometry import FIMicGeometry
-from bench.params import params_dict, parse_assignments
+from bench.flows import advect
+from bench.params import make_params, params_dict, parse_assignments
 from bench.problem import Beamlet, EvalGrid, Problem
 from bench.synthesis import SyntheticCase, convergence_table, ground_truth, plot_convergence, render_instant
 
@@ -311,7 +312,24 @@ def load_problem(path: Path, *, views: tuple[int, ...] | None = None, binning: i
         ground_truth=np.stack(truth),
         beamlets=tuple(Beamlet(**b) for b in meta["beamlets"]),
         meta=meta,
+        true_displacement_um=_true_displacement(meta),
     )
+
+
+def _true_displacement(meta: dict[str, Any]) -> Callable[[np.ndarray], np.ndarray] | None:
+    """Displacement (µm) from t₀ to t₁ of points at t₀, by RK4 through the dataset's own flow."""
+    if len(meta["times_s"]) < 2:
+        return None
+    plugin = _registry().plugins["datasets"].get(meta["dataset"])
+    if plugin is None or not hasattr(plugin, "case"):
+        return None
+    case = plugin().case(make_params(plugin.Params, meta["params"], owner=meta["dataset"]))
+    t0, t1 = (float(t) for t in meta["times_s"][:2])
+
+    def displacement(points_um: np.ndarray) -> np.ndarray:
+        return advect(case.flow, points_um, t0, t1, max_step_s=case.max_step_s) - points_um
+
+    return displacement
 
 
 # --------------------------------------------------------------------------- command line
