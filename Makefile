@@ -12,7 +12,7 @@ $(BIN)/python:
 install: $(BIN)/python
 	@# The CPU build of torch first: an unpinned torch would pull a multi-GB CUDA build.
 	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install "torch==2.13.0"
-	$(BIN)/pip install -e ".[test]"
+	$(BIN)/pip install -e ".[test,ray]"
 
 demo: install
 	$(BIN)/python -m bench run --profile quick

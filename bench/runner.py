@@ -528,4 +528,8 @@ def cli_run(args: argparse.Namespace) -> int:
     print(f"run {plan.run_id}: {len(outcome.computed)} job(s) computed, {len(outcome.skipped)} already stored")
     print(summary(outcome.table))
     print(f"results: {outcome.results_path}")
+    if getattr(args, "report", False):
+        from bench import report
+
+        report.cli_report(str(outcome.run_dir), results_root=Path(args.out), out=None, progress=not args.quiet)
     return 1 if outcome.failed else 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,7 @@ from tqdm.auto import tqdm
 from bench import registry as plugin_registry
 from bench import runner
 from bench.errors import BenchError
+from bench.geometry import FIMicGeometry, parse_views
 from bench.results import ResultStore
 from bench.study import Study, StudyError, load_study
 
@@ -119,6 +121,17 @@ def run_local(specs: list[JobSpec], workers: int, on_done: Callable[[str], None]
             on_done(future.result())
 
 
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast (Ray itself retries for minutes) when ``host:port`` does not accept connections."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s):
+            pass
+    except (OSError, ValueError) as exc:
+        raise BenchError(f"cannot reach a Ray cluster at {address}: {exc}; check --address (host:port of "
+                         "the head node) or drop it to start a local one") from None
+
+
 def run_ray(specs: list[JobSpec], *, address: str | None, cpus_per_job: float, workers: int,
             on_done: Callable[[str], None]) -> None:
     """Run the jobs as Ray tasks; a CUDA job also asks for one GPU."""
@@ -128,6 +141,8 @@ def run_ray(specs: list[JobSpec], *, address: str | None, cpus_per_job: float, w
         raise BenchError("the ray executor needs Ray: pip install '.[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
+        if address and address != "auto":
+            _check_reachable(address)
         try:
             if address:
                 ray.init(address=address, log_to_driver=False)
@@ -158,7 +173,7 @@ def study_table(study: Study, table: pd.DataFrame) -> pd.DataFrame:
         ok[key] = labels.map(lambda item, k=key: item.get(k, "(fixed)"))
     index = [k for k in (study.rows, study.columns) if k and k in ok]
     if study.rows == "views" and "views" in ok:
-        ok["n_views"] = ok["views"].map(lambda text: len(text.split(",")) if text != "all" else 19)
+        ok["n_views"] = ok["views"].map(lambda text: len(parse_views(text) or FIMicGeometry.default().view_numbers))
         index = ["n_views", *index]
     if not index:
         return ok[["method", study.metric]]
@@ -208,5 +223,9 @@ def cli_sweep(args: argparse.Namespace) -> int:
     for row in failed.itertuples():
         print(f"failed: {row.method} on {row.dataset} {row.study_labels}: {row.error}")
     print(f"results: {run_dir / 'results.parquet'}")
+    if args.report:
+        from bench import report
+
+        report.cli_report(str(run_dir), results_root=Path(args.out), out=None, progress=not args.quiet)
     return 1 if len(failed) else 0
 

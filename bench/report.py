@@ -1,0 +1,848 @@
+"""Self-contained HTML report of a run or a sweep: ``python -m bench report [RUN_ID|latest]``.
+
+One HTML file per results folder (:mod:`bench.results`), readable offline:
+inline CSS, no script, every figure a PNG embedded as a ``data:`` URI, a
+Content-Security-Policy that forbids any other resource, and every name,
+parameter and error text escaped. Per dataset and instant it shows
+
+* the metric table of all jobs (best value per column in bold), the FWHM of
+  the ground truth in its own row;
+* XY slices at z = 0 µm and XZ slices at y = 250 µm, ground truth beside each
+  job, one colour scale per figure;
+* x-profiles through the central beamlet at z = −700, 0, 700 µm with the FWHM;
+* isosurfaces at 0.5, 0.65 and 0.8 of the normalised intensity;
+
+and per dataset the convergence (loss or residual and in-run volume SSIM
+against iteration and wall time), the velocity profiles against the truth
+with the velocity error table; for a sweep the study table and plot; failed
+jobs with their errors; and the run's metadata. A section whose data are
+missing (no ground truth, no artifact) is replaced by a note saying why.
+
+Volumes come from ``artifacts/<job>/volumes.npz`` (≤ 64³) and are shown
+after the run's intensity normalisation (:mod:`bench.normalise`), so that
+[0, 1] is a common colour scale.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+from matplotlib import colormaps
+from tqdm.auto import tqdm
+
+from bench import report_figures as figures
+from bench.errors import BenchError
+from bench.geometry import FIMicGeometry, parse_views
+from bench.normalise import NORMALISATIONS, normalise_pair
+from bench.problem import EvalGrid
+from bench.profiles import PROFILE_NORMALISATION, PROFILE_Z_UM
+from bench.results import MANIFEST, atomic_write, read_results
+from bench.velocity import velocity_errors
+
+REPORTS_ROOT = Path(os.environ.get("FIMIC_BENCH_REPORTS", "reports"))
+SLICE_Z_UM = 0.0  # XY slice depth
+SLICE_Y_UM = 250.0  # XZ slice position: through the upper row of beamlets
+MAX_FIGURE_JOBS = 8  # volume figures show at most this many jobs (the best by SSIM)
+META_COLUMNS = ("profile", "views", "binning", "normalisation", "device", "threads", "machine", "git_commit")
+
+
+# ------------------------------------------------------------------ columns
+@dataclass(frozen=True)
+class Column:
+    """A metric column of the report: result column, heading, format and which value is best."""
+
+    key: str
+    title: str
+    digits: str
+    best: str | None  # "max", "min", "truth" (closest to the ground truth's value) or None
+    truth_key: str | None = None
+
+    def text(self, value: Any) -> str:
+        return _number(value, self.digits)
+
+
+def _fwhm_column(z_um: float) -> Column:
+    return Column(f"fwhm_um_z{z_um:g}", f"FWHM z = {z_um:g} µm", ".1f", "truth", f"fwhm_truth_um_z{z_um:g}")
+
+
+QUALITY_COLUMNS = (
+    Column("ssim", "SSIM", ".4f", "max"),
+    Column("psnr_db", "PSNR (dB)", ".2f", "max"),
+    Column("nrmse", "NRMSE", ".4f", "min"),
+    Column("mse", "MSE", ".3e", "min"),
+    *(_fwhm_column(z) for z in PROFILE_Z_UM),
+)
+COST_COLUMNS = (
+    Column("iterations", "iterations", ".0f", None),
+    Column("wall_s", "wall time (s)", ".3g", "min"),
+    Column("cpu_s", "CPU time (s)", ".3g", "min"),
+    Column("peak_mem_mb", "peak memory (MiB)", ".0f", "min"),
+    Column("peak_gpu_mem_mb", "peak GPU memory (MiB)", ".0f", "min"),
+)
+VELOCITY_COLUMNS = (
+    Column("velocity_rms_pct", "u RMS error (% of max u)", ".2f", "min"),
+    Column("velocity_bias_pct", "u bias (% of max u)", ".2f", None),
+    Column("velocity_v_rms_pct", "v RMS error (% of max u)", ".2f", "min"),
+    Column("velocity_rejected_frac", "rejected slices", ".1%", "min"),
+)
+DIRECTIONS = {c.key: c.best for c in (*QUALITY_COLUMNS, *COST_COLUMNS)}
+
+
+def _number(value: Any, digits: str) -> str:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return html.escape(str(value))
+    return "—" if not math.isfinite(number) else format(number, digits)
+
+
+def _finite(value: Any) -> bool:
+    try:
+        return math.isfinite(float(value))
+    except (TypeError, ValueError):
+        return False
+
+
+# ------------------------------------------------------------------ the jobs of a run
+@dataclass
+class JobView:
+    """One stored job: its rows (one per instant), label, colour and artifact folder."""
+
+    key: str
+    method: str
+    dataset: str
+    rows: pd.DataFrame
+    folder: Path
+    labels: dict[str, Any]
+    label: str = ""
+    colour: str = "C0"
+
+    @property
+    def ok(self) -> bool:
+        return bool((self.rows["status"] == "ok").all())
+
+    def value(self, column: str, instant: int | None = None) -> Any:
+        """The job's ``column`` at ``instant`` (None: the first finite value of any instant)."""
+        if column not in self.rows:
+            return math.nan
+        rows = self.rows if instant is None else self.rows[self.rows["instant"] == instant]
+        values = rows[column].tolist()
+        return next((v for v in values if _finite(v)), values[0] if values else math.nan)
+
+    def param_text(self, column: str) -> str:
+        """``key=value, …`` of a JSON parameter column (``params`` or ``dataset_params``)."""
+        return ", ".join(f"{k}={v}" for k, v in _json(self.value(column)).items())
+
+    @cached_property
+    def volumes(self) -> dict[str, np.ndarray] | None:
+        path = self.folder / "volumes.npz"
+        if not path.exists():
+            return None
+        with np.load(path) as saved:
+            return {name: saved[name] for name in saved.files}
+
+    @property
+    def grid(self) -> EvalGrid | None:
+        v = self.volumes
+        if v is None or ("recon" not in v and "truth" not in v):
+            return None
+        shape = (v["recon"] if "recon" in v else v["truth"]).shape[1:]
+        return EvalGrid(tuple(shape), tuple(tuple(b) for b in v["bounds_um"]))
+
+    def volume(self, name: str, instant: int) -> np.ndarray | None:
+        """``recon`` or ``truth`` at ``instant`` as float32 (peak 1 over the job), None if not stored."""
+        v = self.volumes
+        if v is None or name not in v or instant >= len(v[name]):
+            return None
+        return v[name][instant].astype(np.float32)
+
+    def table(self, name: str) -> pd.DataFrame | None:
+        """Artifact ``<name>.parquet`` (history, profiles, velocity), None when absent."""
+        path = self.folder / f"{name}.parquet"
+        return pd.read_parquet(path) if path.exists() else None
+
+    @property
+    def trace(self) -> str:
+        path = self.folder / "error.txt"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+
+def _json(text: Any) -> dict[str, Any]:
+    if not isinstance(text, str) or not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except ValueError:
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def _job_label(method: str, labels: dict[str, Any]) -> str:
+    """``hash[levels=12,features=2]`` from the swept values (a study key's own plug-in prefix dropped)."""
+    if not labels:
+        return method
+    parts = [f"{k.removeprefix(method + '.')}={v}" for k, v in labels.items()]
+    return f"{method}[{','.join(parts)}]"
+
+
+def _value_order(key: str) -> Callable[[Any], tuple]:
+    """Sort key of a swept value: numbers by value, view subsets by their number of views, text by text."""
+    all_views = len(FIMicGeometry.default().view_numbers)
+
+    def order(value: Any) -> tuple:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return (0, float(value), "")
+        if key == "views" and isinstance(value, str):
+            try:
+                views = parse_views(value)
+            except BenchError:
+                return (2, 0.0, value)
+            return (1, float(all_views if views is None else len(views)), value)
+        return (2, 0.0, str(value))
+
+    return order
+
+
+def load_jobs(run_dir: Path, table: pd.DataFrame) -> list[JobView]:
+    """The run's jobs, ordered by method and swept values, each with a unique label and a colour."""
+    jobs = []
+    for key, rows in table.groupby("job_key", sort=False):
+        first = rows.iloc[0]
+        labels = _json(first.get("study_labels"))
+        jobs.append(JobView(str(key), str(first["method"]), str(first["dataset"]),
+                            rows.sort_values("instant").reset_index(drop=True),
+                            run_dir / "artifacts" / str(key), labels))
+
+    def order(job: JobView) -> tuple:
+        return (job.dataset, job.method, *(_value_order(k)(v) for k, v in job.labels.items()), job.key)
+
+    jobs.sort(key=order)
+    seen: dict[tuple[str, str], int] = {}
+    for job in jobs:
+        job.label = _job_label(job.method, job.labels)
+        count = seen.get((job.dataset, job.label), 0)
+        seen[(job.dataset, job.label)] = count + 1
+        if count:
+            job.label += f" #{count + 1}"
+    palette = colormaps["tab10" if len({j.label for j in jobs}) <= 10 else "tab20"]
+    colours: dict[str, str] = {}
+    for job in jobs:
+        if job.label not in colours:
+            rgba = palette(len(colours) % palette.N)
+            colours[job.label] = "#{:02x}{:02x}{:02x}".format(*(round(255 * c) for c in rgba[:3]))
+        job.colour = colours[job.label]
+    return jobs
+
+
+# ------------------------------------------------------------------ finding a run
+def _modified(run_dir: Path) -> float:
+    """Latest modification time of a run folder, its manifest and its result table."""
+    paths = [run_dir, run_dir / MANIFEST, run_dir / "results.parquet"]
+    return max(p.stat().st_mtime for p in paths if p.exists())
+
+
+def list_runs(results_root: Path) -> list[Path]:
+    """Run folders (with a manifest) under ``results_root``, oldest first."""
+    root = Path(results_root)
+    runs = [p for p in root.iterdir() if (p / MANIFEST).is_file()] if root.is_dir() else []
+    return sorted(runs, key=_modified)
+
+
+def find_run(run: str, results_root: Path) -> Path:
+    """The folder of run ``run``: a run id under ``results_root``, ``latest``, or a run folder's path.
+
+    Raises :class:`BenchError` listing the runs that exist when there is no such run.
+    """
+    runs = list_runs(results_root)
+    if run == "latest":
+        if not runs:
+            raise BenchError(f"no runs in {results_root}: run 'python -m bench run' first or give --results DIR")
+        return runs[-1]
+    for candidate in (Path(results_root) / run, Path(run)):
+        if (candidate / MANIFEST).is_file():
+            return candidate
+    names = ", ".join(p.name for p in reversed(runs)) or "none"
+    raise BenchError(f"no run {run!r} in {results_root}; runs there (newest first): {names}; or use 'latest'")
+
+
+# ------------------------------------------------------------------ HTML pieces
+CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",sans-serif;margin:0 auto;max-width:1400px;padding:1em 2em;
+color:#222;background:#fff;line-height:1.4}
+h1{font-size:1.6em;margin-bottom:.2em}h2{border-bottom:2px solid #ccd;padding-bottom:.2em;margin-top:2em}
+h3{margin-top:1.6em}h4{margin:1.2em 0 .4em}
+table{border-collapse:collapse;margin:.5em 0 1em;font-size:.85em}
+th,td{border:1px solid #ccd;padding:.25em .55em;text-align:right;vertical-align:top}
+th{background:#eef;text-align:center}td.text,th.text{text-align:left}
+td.best{font-weight:bold;background:#e3f5e1}tr.truth td{color:#555;font-style:italic}
+tr.failed td{color:#a00}.note{background:#fff8e0;border-left:4px solid #e0b000;padding:.4em .8em;margin:.6em 0}
+img{max-width:100%;height:auto;display:block;margin:.4em 0}
+code,pre{font-family:ui-monospace,Menlo,Consolas,monospace;font-size:.85em}
+pre{background:#f6f6f8;padding:.6em;overflow-x:auto;white-space:pre-wrap}
+nav ul{columns:3;font-size:.9em}.job{white-space:nowrap}.swatch{display:inline-block;width:.9em;height:.9em;margin-right:.3em;
+vertical-align:middle;border-radius:2px}
+"""
+CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
+
+
+def _e(value: Any) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _slug(*parts: Any) -> str:
+    text = "-".join(str(p) for p in parts)
+    return re.sub(r"[^A-Za-z0-9_-]+", "-", text).strip("-") or "section"
+
+
+def _note(text: str) -> str:
+    return f'<p class="note">{_e(text)}</p>'
+
+
+def _image(data: bytes, alt: str) -> str:
+    encoded = base64.b64encode(data).decode("ascii")
+    return f'<img alt="{_e(alt)}" src="data:image/png;base64,{encoded}">'
+
+
+def _swatch(job: JobView) -> str:
+    return f'<span class="job"><span class="swatch" style="background:{job.colour}"></span>{_e(job.label)}</span>'
+
+
+@dataclass
+class Cell:
+    """A table cell: escaped HTML content and CSS classes."""
+
+    content: str
+    classes: tuple[str, ...] = ()
+
+    def html(self) -> str:
+        cls = f' class="{" ".join(self.classes)}"' if self.classes else ""
+        return f"<td{cls}>{self.content}</td>"
+
+
+def _table(headers: Sequence[str], rows: Iterable[tuple[str, Sequence[Cell]]]) -> str:
+    """An HTML table; ``rows`` are (row class, cells); headers are plain text."""
+    head = "".join(f"<th>{_e(h)}</th>" for h in headers)
+    lines = []
+    for cls, cells in rows:
+        attribute = f' class="{cls}"' if cls else ""
+        lines.append(f"<tr{attribute}>{''.join(c.html() for c in cells)}</tr>")
+    body = "".join(lines)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _best_index(values: Sequence[Any], best: str | None, targets: Sequence[Any] | None = None) -> set[int]:
+    """Positions of the best finite value(s): largest, smallest, or closest to the target."""
+    if best is None:
+        return set()
+    scores = []
+    for i, v in enumerate(values):
+        if not _finite(v):
+            continue
+        if best == "truth":
+            if targets is None or not _finite(targets[i]):
+                continue
+            scores.append((abs(float(v) - float(targets[i])), i))
+        else:
+            scores.append((-float(v) if best == "max" else float(v), i))
+    if len(scores) < 2:
+        return set()
+    top = min(s for s, _ in scores)
+    return {i for s, i in scores if s == top}
+
+
+def _section(kind: str, anchor: str, title: str, body: str, level: int = 3) -> str:
+    return f'<section class="{kind}" id="{anchor}"><h{level}>{_e(title)}</h{level}>{body}</section>'
+
+
+# ------------------------------------------------------------------ the report
+@dataclass
+class Report:
+    """The pieces of one run's report; :meth:`html` assembles the page."""
+
+    run_dir: Path
+    manifest: dict[str, Any]
+    table: pd.DataFrame
+    jobs: list[JobView]
+    progress: bool = False
+    toc: list[tuple[int, str, str]] = field(default_factory=list)
+    ids: int = 0
+
+    @classmethod
+    def load(cls, run_dir: Path, *, progress: bool = False) -> "Report":
+        run_dir = Path(run_dir)
+        table = read_results(run_dir)
+        manifest = json.loads((run_dir / MANIFEST).read_text())
+        jobs = load_jobs(run_dir, table) if len(table) else []
+        return cls(run_dir, manifest, table, jobs, progress)
+
+    # ---------------------------------------------------------- shared data
+    @property
+    def study(self) -> dict[str, Any]:
+        """The sweep's study description (name, title, rows, columns, metric, instant); {} for a plain run."""
+        info = self.manifest.get("study") or self.manifest.get("inputs", {}).get("study") or {}
+        if not info and "study" in self.table:
+            first = self.table.iloc[0]
+            info = {"name": first["study"], "title": first.get("study_title", first["study"])}
+        return dict(info)
+
+    @cached_property
+    def normalisation(self) -> str:
+        """The run's normalisation when it is one of :data:`NORMALISATIONS`, else ``percentile``."""
+        used = set(self.table["normalisation"].dropna()) if "normalisation" in self.table else set()
+        if len(used) == 1 and (only := next(iter(used))) in NORMALISATIONS:
+            return only
+        return PROFILE_NORMALISATION
+
+    def normalised(self, job: JobView, instant: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The job's reconstruction and truth at ``instant`` after the run's normalisation."""
+        recon, truth = job.volume("recon", instant), job.volume("truth", instant)
+        method = self.normalisation
+        if truth is None and method == "lsq_gain":  # a gain onto the truth needs the truth
+            method = "minmax"
+        if recon is not None:
+            recon = normalise_pair(recon, truth if truth is not None else recon, method)[0]
+        if truth is not None:
+            truth = normalise_pair(truth, truth, method)[1]
+        return recon, truth
+
+    def datasets(self) -> list[str]:
+        return list(dict.fromkeys(job.dataset for job in self.jobs))
+
+    def jobs_of(self, dataset: str) -> list[JobView]:
+        return [job for job in self.jobs if job.dataset == dataset]
+
+    def instants(self, dataset: str) -> list[tuple[int, float]]:
+        rows = self.table[self.table["dataset"] == dataset]
+        pairs = rows[["instant", "t_s"]].drop_duplicates("instant").sort_values("instant")
+        return [(int(i), float(t)) for i, t in zip(pairs["instant"], pairs["t_s"])]
+
+    def _id(self, kind: str, *parts: Any) -> str:
+        """A unique element id: the slug of ``kind`` and ``parts`` and a running number."""
+        self.ids += 1
+        return _slug(kind, *parts, self.ids)
+
+    def _anchor(self, level: int, kind: str, title: str, *parts: Any) -> str:
+        """A unique id for a section listed in the table of contents."""
+        anchor = self._id(kind, *parts)
+        self.toc.append((level, anchor, title))
+        return anchor
+
+    # ---------------------------------------------------------- page
+    def html(self) -> str:
+        body = [self._header()]
+        work = [(d, i, t) for d in self.datasets() for i, t in self.instants(d)]
+        with tqdm(total=len(work) + len(self.datasets()), desc="report", unit="section",
+                  disable=not self.progress, leave=False) as bar:
+            if self.study:
+                body.append(self._study())
+            if not self.jobs:
+                body.append(_note("This run has no finished jobs yet: run it (again) to fill the report."))
+            for dataset in self.datasets():
+                anchor = self._anchor(2, "dataset", f"Dataset {dataset}", dataset)
+                parts = [f'<section class="dataset" id="{anchor}"><h2>{_e("Dataset " + dataset)}</h2>']
+                parts.append(self._dataset_params(dataset))
+                for instant, t_s in self.instants(dataset):
+                    parts.append(self._instant(dataset, instant, t_s))
+                    bar.update()
+                parts.append(self._convergence(dataset))
+                parts.append(self._velocity(dataset))
+                parts.append("</section>")
+                body.append("".join(parts))
+                bar.update()
+            body.append(self._failed())
+            body.append(self._metadata())
+        toc = "".join(f'<li style="margin-left:{(level - 2) * 1.2}em"><a href="#{a}">{_e(t)}</a></li>'
+                      for level, a, t in self.toc)
+        title = f"FIMic-Bench report: {self.run_dir.name}"
+        return (
+            "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
+            '<meta name="viewport" content="width=device-width, initial-scale=1">'
+            f"<title>{_e(title)}</title><style>{CSS}</style></head><body>"
+            f"{body[0]}<nav><h2>Contents</h2><ul>{toc}</ul></nav>{''.join(body[1:])}</body></html>\n"
+        )
+
+    def _header(self) -> str:
+        n_failed = sum(not job.ok for job in self.jobs)
+        study = self.study
+        lines = [f"<h1>{_e('FIMic-Bench report: ' + self.run_dir.name)}</h1>"]
+        if study:
+            lines.append(f"<p><strong>{_e('Study: ' + str(study.get('title', study.get('name', ''))))}</strong></p>")
+        created = self.manifest.get("created", "unknown")
+        lines.append(
+            f"<p>{_e(len(self.jobs))} job(s) on {_e(len(self.datasets()))} dataset(s), {_e(n_failed)} failed; "
+            f"run created {_e(created)}; volumes shown after the <code>{_e(self.normalisation)}</code> "
+            "intensity normalisation.</p>"
+        )
+        return "".join(lines)
+
+    def _dataset_params(self, dataset: str) -> str:
+        texts = sorted({job.param_text("dataset_params") for job in self.jobs_of(dataset)})
+        return "".join(f"<p>Dataset parameters: <code>{_e(t or 'defaults')}</code></p>" for t in texts)
+
+    # ---------------------------------------------------------- per instant
+    def _instant(self, dataset: str, instant: int, t_s: float) -> str:
+        title = f"{dataset}, instant t{instant} = {t_s:g} s"
+        anchor = self._anchor(3, "instant", title, dataset, instant)
+        jobs = self.jobs_of(dataset)
+        return (f'<section class="instant" id="{anchor}"><h3>{_e(title)}</h3>'
+                f"{self._metrics(dataset, instant, jobs)}{self._slices(dataset, instant, jobs)}"
+                f"{self._profiles(dataset, instant, jobs)}{self._isosurfaces(dataset, instant, jobs)}</section>")
+
+    def _metrics(self, dataset: str, instant: int, jobs: list[JobView]) -> str:
+        anchor = self._id("metrics", dataset, instant)
+        quality = [c for c in QUALITY_COLUMNS if any(_finite(j.value(c.key, instant)) for j in jobs)]
+        cost = [c for c in COST_COLUMNS if any(_finite(j.value(c.key, instant)) for j in jobs)]
+        notes = []
+        if not quality:
+            notes.append(_note("No quality metrics: this run has no ground truth (or no job succeeded), so SSIM, "
+                               "PSNR, NRMSE, MSE and FWHM are omitted; only the cost columns are shown."))
+        columns = quality + cost
+        values = {c.key: [j.value(c.key, instant) for j in jobs] for c in columns}
+        targets = {c.key: [j.value(c.truth_key, instant) for j in jobs] for c in columns if c.truth_key}
+        best = {c.key: _best_index(values[c.key], c.best, targets.get(c.key)) for c in columns}
+        rows = []
+        truth_fwhm = [c for c in quality if c.truth_key]
+        if truth_fwhm:
+            cells = [Cell("ground truth", ("text",)), Cell("", ("text",))]
+            for c in columns:
+                known = [v for v in targets.get(c.key, []) if _finite(v)]
+                cells.append(Cell(c.text(float(np.median(known))) if known else ""))
+            rows.append(("truth", cells))
+        for k, job in enumerate(jobs):
+            status = "ok" if job.ok else '<a href="#failed">failed</a>'
+            cells = [Cell(_swatch(job), ("text",)), Cell(status, ("text",))]
+            cells += [Cell(c.text(values[c.key][k]), ("best",) if k in best[c.key] else ()) for c in columns]
+            rows.append(("" if job.ok else "failed", cells))
+        headers = ["job", "status", *(c.title for c in columns)]
+        caption = ("<p>Best value per column in bold (FWHM: closest to the ground truth's). Times and memory are "
+                   "per job (all instants).</p>")
+        return _section("metrics", anchor, "Metrics", "".join(notes) + _table(headers, rows) + caption, 4)
+
+    def _figure_jobs(self, jobs: list[JobView], instant: int) -> tuple[list[JobView], str]:
+        """The jobs with a stored reconstruction, at most :data:`MAX_FIGURE_JOBS` (best SSIM first), and a note."""
+        stored = [j for j in jobs if j.ok and j.volume("recon", instant) is not None]
+        if len(stored) <= MAX_FIGURE_JOBS:
+            return stored, ""
+        ranked = sorted(stored, key=lambda j: -float(j.value("ssim", instant)) if _finite(j.value("ssim", instant))
+                        else math.inf)
+        chosen = set(id(j) for j in ranked[:MAX_FIGURE_JOBS])
+        note = _note(f"{len(stored)} jobs have volumes; the figure shows the {MAX_FIGURE_JOBS} with the best SSIM.")
+        return [j for j in stored if id(j) in chosen], note
+
+    def _volume_panels(self, jobs: list[JobView], instant: int) -> tuple[list[figures.Panel], EvalGrid | None, bool]:
+        """Normalised volume panels, the truth first when stored; the grid; whether the truth is shown."""
+        panels: list[figures.Panel] = []
+        truth_shown = False
+        for job in jobs:
+            recon, truth = self.normalised(job, instant)
+            if truth is not None and not truth_shown:
+                panels.insert(0, figures.Panel("ground truth", truth, figures.TRUTH_PANEL_COLOUR))
+                truth_shown = True
+            panels.append(figures.Panel(job.label, recon, job.colour))
+        return panels, jobs[0].grid, truth_shown
+
+    def _slices(self, dataset: str, instant: int, jobs: list[JobView]) -> str:
+        anchor = self._id("slices", dataset, instant)
+        title = f"Slices: XY at z = {SLICE_Z_UM:g} µm, XZ at y = {SLICE_Y_UM:g} µm"
+        shown, note = self._figure_jobs(jobs, instant)
+        if not shown:
+            return _section("slices", anchor, title, _note("No stored reconstruction volumes for this instant."), 4)
+        panels, grid, truth_shown = self._volume_panels(shown, instant)
+        if not truth_shown:
+            note += _note("No ground truth in this run: the slices show the reconstructions only.")
+        image = figures.slices(panels, grid, z_um=SLICE_Z_UM, y_um=SLICE_Y_UM)
+        return _section("slices", anchor, title, note + _image(image, title), 4)
+
+    def _isosurfaces(self, dataset: str, instant: int, jobs: list[JobView]) -> str:
+        anchor = self._id("isosurfaces", dataset, instant)
+        levels = ", ".join(f"{v:g}" for v in figures.ISO_LEVELS)
+        title = f"Isosurfaces at {levels} of the normalised intensity"
+        shown, note = self._figure_jobs(jobs, instant)
+        if not shown:
+            return _section("isosurfaces", anchor, title, _note("No stored reconstruction volumes for this instant."),
+                            4)
+        panels, grid, truth_shown = self._volume_panels(shown, instant)
+        if not truth_shown:
+            note += _note("No ground truth in this run: the isosurfaces show the reconstructions only.")
+        return _section("isosurfaces", anchor, title, note + _image(figures.isosurfaces(panels, grid), title), 4)
+
+    def _profiles(self, dataset: str, instant: int, jobs: list[JobView]) -> str:
+        anchor = self._id("profiles", dataset, instant)
+        title = "x-profiles through the central beamlet"
+        curves, truth, notes = [], None, []
+        truth_fwhm: dict[float, float] = {}
+        for job in jobs:
+            table = job.table("profiles") if job.ok else None
+            if table is None:
+                continue
+            table = table[table["instant"] == instant] if "instant" in table else table
+            if not len(table):
+                continue
+            fwhm = {z: float(job.value(f"fwhm_um_z{z:g}", instant)) for z in PROFILE_Z_UM}
+            curves.append(figures.ProfileCurve(job.label, job.colour, table, fwhm))
+            if truth is None and "truth" in table and table["truth"].notna().any():
+                truth = table
+                truth_fwhm = {z: float(job.value(f"fwhm_truth_um_z{z:g}", instant)) for z in PROFILE_Z_UM}
+        if not curves:
+            return _section("profiles", anchor, title, _note("No stored profiles (profiles.parquet) for this instant."),
+                            4)
+        if truth is None:
+            notes.append(_note("No ground truth in this run: the true profile and its FWHM are omitted."))
+        depths = sorted(set().union(*(set(c.table["z_um"]) for c in curves)))
+        image = figures.profiles(curves, truth, truth_fwhm, depths)
+        return _section("profiles", anchor, title, "".join(notes) + _image(image, title), 4)
+
+    # ---------------------------------------------------------- per dataset
+    def _convergence(self, dataset: str) -> str:
+        title = f"{dataset}: convergence"
+        anchor = self._anchor(3, "convergence", title, dataset)
+        series = [figures.Series(j.label, j.colour, h) for j in self.jobs_of(dataset)
+                  if j.ok and (h := j.table("history")) is not None and {"iteration", "wall_s", "instant"} <= set(h)]
+        if not series:
+            return _section("convergence", anchor, title, _note("No job stored a history (history.parquet)."))
+        with_ssim = any("ssim" in s.table and s.table["ssim"].notna().any() for s in series)
+        notes = "" if with_ssim else _note("No in-run volume SSIM in the histories (no ground truth): only the "
+                                           "loss and residual are plotted.")
+        caption = ("<p>Classical methods record the projection residual ‖b − Ax‖/‖b‖, neural fields the training "
+                   "loss; line style: instant (solid t0, dashed t1). The in-run SSIM is computed by each method "
+                   "on min-max normalised volumes and may differ from the metric table's.</p>")
+        image = figures.convergence(series, with_ssim=with_ssim)
+        return _section("convergence", anchor, title, notes + caption + _image(image, title))
+
+    def _velocity(self, dataset: str) -> str:
+        title = f"{dataset}: velocity"
+        anchor = self._anchor(3, "velocity", title, dataset)
+        jobs = [j for j in self.jobs_of(dataset) if j.ok]
+        tables = {j.key: t for j in jobs if (t := j.table("velocity")) is not None and len(t)}
+        has_columns = any(_finite(j.value(c.key)) for j in jobs for c in VELOCITY_COLUMNS)
+        if not tables and not has_columns:
+            return _section("velocity", anchor, title, _note(
+                "No velocity results (velocity.parquet): the run has a single instant, no beamlets or no known "
+                "displacement."))
+        parts = [self._velocity_table(jobs, tables)]
+        series, truth_volume, analytic = [], None, None
+        for job in jobs:
+            table = tables.get(job.key)
+            if table is None:
+                continue
+            source = table["source"] if "source" in table else pd.Series("recon", index=table.index)
+            series.append(figures.Series(job.label, job.colour, table[source == "recon"]))
+            if truth_volume is None and (source == "truth").any():
+                truth_volume = table[source == "truth"]
+            if analytic is None and "true_u_um_s" in table:
+                analytic = table[source == "recon"] if (source == "recon").any() else table
+        if analytic is None:
+            parts.append(_note("No true displacement is known for this dataset: the flow's profile is omitted."))
+        if truth_volume is None:
+            parts.append(_note("No ground-truth volumes: the correlation floor (velocity of the true volumes) is "
+                               "omitted."))
+        if series:
+            coordinate, label = self._velocity_axis(dataset, jobs)
+            image = figures.velocity(series, truth_volume, analytic, coordinate, label)
+            parts.append(_image(image, title))
+        return _section("velocity", anchor, title, "".join(parts))
+
+    def _velocity_axis(self, dataset: str, jobs: list[JobView]) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
+        """Wall distance for a wall-bounded (turbulent) dataset, else z/H with H the channel height."""
+        params = _json(jobs[0].value("dataset_params")) if jobs else {}
+        if "wall_z_um" in params:
+            wall = float(params["wall_z_um"])
+            return (lambda z: z - wall), f"wall distance z − ({wall:g} µm) (µm)"
+        height = params.get("channel_height_um")
+        if height is None:
+            grid = next((j.grid for j in jobs if j.grid is not None), None)
+            height = (grid.bounds_um[2][1] - grid.bounds_um[2][0]) if grid is not None else 1800.0
+        return (lambda z: z / float(height)), f"z / H (H = {float(height):g} µm)"
+
+    def _velocity_table(self, jobs: list[JobView], tables: dict[str, pd.DataFrame]) -> str:
+        """Errors per job from the result columns, else recomputed from velocity.parquet."""
+        def errors(job: JobView, prefix: str, source: str) -> dict[str, float]:
+            found = {c.key: job.value(prefix + c.key) for c in VELOCITY_COLUMNS}
+            if any(_finite(v) for v in found.values()):
+                return found
+            table = tables.get(job.key)
+            if table is None or "true_u_um_s" not in table:
+                return found
+            if "source" in table:
+                table = table[table["source"] == source]
+            return velocity_errors(table) if len(table) else found
+
+        entries = [(job, errors(job, "", "recon")) for job in jobs]
+        floors = [errors(job, "truth_", "truth") for job in jobs]
+        floor = next((v for v in floors if any(_finite(x) for x in v.values())), None)
+        if not any(_finite(v) for _, values in entries for v in values.values()):
+            return _note("No velocity errors: the true displacement is unknown for this dataset.")
+        best = {c.key: _best_index([values[c.key] for _, values in entries], c.best) for c in VELOCITY_COLUMNS}
+        rows = []
+        if floor is not None:
+            rows.append(("truth", [Cell("ground-truth volumes (correlation floor)", ("text",))]
+                         + [Cell(c.text(floor[c.key])) for c in VELOCITY_COLUMNS]))
+        for k, (job, values) in enumerate(entries):
+            rows.append(("", [Cell(_swatch(job), ("text",))]
+                         + [Cell(c.text(values[c.key]), ("best",) if k in best[c.key] else ()) for c in VELOCITY_COLUMNS]))
+        return _table(["job", *(c.title for c in VELOCITY_COLUMNS)], rows)
+
+    # ---------------------------------------------------------- sweep
+    def _study(self) -> str:
+        study = self.study
+        title = f"Study: {study.get('title', study.get('name', ''))}"
+        anchor = self._anchor(2, "study", title)
+        metric = str(study.get("metric", "ssim"))
+        instant = int(study.get("instant", 0))
+        parts = [f"<p>Metric <code>{_e(metric)}</code> at instant t{_e(instant)}; rows "
+                 f"<code>{_e(study.get('rows', '—'))}</code>, columns <code>{_e(study.get('columns') or '—')}</code>."
+                 "</p>"]
+        if metric not in self.table:
+            parts.append(_note(f"The results have no column {metric!r}: the study table is omitted."))
+        for dataset in self.datasets():
+            jobs = [j for j in self.jobs_of(dataset) if j.labels]
+            if not jobs:
+                continue
+            parts.append(f"<h3>{_e(dataset)}</h3>")
+            if metric in self.table:
+                parts.append(self._study_tables(jobs, study, metric, instant))
+            times = [(j.label, float(j.value("wall_s")), j.colour) for j in jobs if j.ok and _finite(j.value("wall_s"))]
+            if times:
+                labels, seconds, colours = zip(*times)
+                parts.append("<h4>Time per job</h4>" + _image(figures.time_bars(labels, seconds, colours),
+                                                             "wall time per job"))
+        return f'<section class="study" id="{anchor}"><h2>{_e(title)}</h2>{"".join(parts)}</section>'
+
+    def _study_tables(self, jobs: list[JobView], study: dict[str, Any], metric: str, instant: int) -> str:
+        """A 2-D table and heat map per method (rows × columns given), else a table and plot per swept key."""
+        ok = [j for j in jobs if j.ok]
+        rows_key, columns_key = study.get("rows"), study.get("columns")
+        parts = []
+        if rows_key and columns_key and any(rows_key in j.labels and columns_key in j.labels for j in ok):
+            for method in dict.fromkeys(j.method for j in ok):
+                points = [j for j in ok if j.method == method and rows_key in j.labels and columns_key in j.labels]
+                grid = self._pivot(points, rows_key, columns_key, metric, instant)
+                parts.append(f"<h4>{_e(method)}: {_e(metric)} over {_e(rows_key)} × {_e(columns_key)}</h4>")
+                parts.append(self._pivot_html(grid, rows_key, metric))
+                parts.append(_image(figures.study_heatmap(grid, rows=rows_key, columns=columns_key, metric=metric),
+                                    f"{metric} heat map"))
+            return "".join(parts)
+        keys = list(dict.fromkeys([k for k in (rows_key,) if k] + [k for j in ok for k in j.labels]))
+        colours = {j.method: j.colour for j in ok}
+        for key in keys:
+            points = [j for j in ok if key in j.labels]
+            if not points:
+                continue
+            table = self._pivot(points, key, None, metric, instant)
+            parts.append(f"<h4>{_e(metric)} against {_e(key)}</h4>")
+            parts.append(self._pivot_html(table, key, metric))
+            parts.append(_image(figures.study_lines(table, colours, key=key, metric=metric), f"{metric} vs {key}"))
+        if not parts:
+            parts.append(_note("No successful study point: the study table is empty."))
+        return "".join(parts)
+
+    @staticmethod
+    def _pivot(points: list[JobView], rows_key: str, columns_key: str | None, metric: str, instant: int
+               ) -> pd.DataFrame:
+        """``metric`` at ``instant`` with the ``rows_key`` values as index and the ``columns_key`` values
+        (or the methods) as columns, both in the swept values' natural order."""
+        records = [{"row": j.labels[rows_key], "column": j.labels[columns_key] if columns_key else j.method,
+                    "value": float(j.value(metric, instant))} for j in points]
+        frame = pd.DataFrame(records)
+        order_rows = sorted(dict.fromkeys(frame["row"]), key=_value_order(rows_key))
+        order_columns = sorted(dict.fromkeys(frame["column"]), key=_value_order(columns_key or "method"))
+        table = frame.groupby(["row", "column"], sort=False)["value"].mean().unstack("column")
+        return table.reindex(index=order_rows, columns=order_columns)
+
+    @staticmethod
+    def _pivot_html(table: pd.DataFrame, rows_key: str, metric: str) -> str:
+        values = table.to_numpy(dtype=float)
+        best = _best_index(list(values.ravel()), DIRECTIONS.get(metric, "max"))
+        columns = list(table.columns)
+        rows = []
+        for i, index in enumerate(table.index):
+            cells = [Cell(_e(index), ("text",))]
+            for j in range(len(columns)):
+                flat = i * len(columns) + j
+                cells.append(Cell(_number(values[i, j], ".4g"), ("best",) if flat in best else ()))
+            rows.append(("", cells))
+        return _table([rows_key, *(str(c) for c in columns)], rows)
+
+    # ---------------------------------------------------------- failures and metadata
+    def _failed(self) -> str:
+        failed = [j for j in self.jobs if not j.ok]
+        anchor = "failed"
+        self.toc.append((2, anchor, "Failed jobs"))
+        if not failed:
+            return _section("failed", anchor, "Failed jobs", "<p>None: every job succeeded.</p>", 2)
+        items = []
+        for job in failed:
+            error = next((str(e) for e in job.rows["error"] if isinstance(e, str) and e), "no error message stored")
+            trace = job.trace
+            details = f"<details><summary>traceback</summary><pre>{_e(trace)}</pre></details>" if trace else ""
+            items.append(f"<li><strong>{_e(job.label)}</strong> on {_e(job.dataset)}: "
+                         f'<code class="error">{_e(error)}</code>{details}</li>')
+        return _section("failed", anchor, "Failed jobs", f"<ul>{''.join(items)}</ul>", 2)
+
+    def _metadata(self) -> str:
+        anchor = "metadata"
+        self.toc.append((2, anchor, "Run metadata"))
+        pairs = [("run id", self.run_dir.name), ("created", self.manifest.get("created", "")),
+                 ("results schema", self.manifest.get("schema_version", ""))]
+        varying = []
+        for column in META_COLUMNS:
+            if column not in self.table:
+                continue
+            values = list(dict.fromkeys(str(v) for v in self.table[column].dropna()))
+            if len(values) == 1:
+                pairs.append((column, values[0]))
+            elif values:
+                pairs.append((column, "varies by job (see the job table)"))
+                varying.append(column)
+        summary = _table(["item", "value"], [("", [Cell(_e(k), ("text",)), Cell(_e(v), ("text",))]) for k, v in pairs])
+        headers = ["job", "method", "dataset", "status", "parameters", *varying, "job key"]
+        rows = []
+        for job in self.jobs:
+            cells = [Cell(_swatch(job), ("text",)), Cell(_e(job.method), ("text",)), Cell(_e(job.dataset), ("text",)),
+                     Cell(_e(job.value("status")), ("text",)), Cell(f"<code>{_e(job.param_text('params'))}</code>",
+                                                                   ("text",))]
+            cells += [Cell(_e(job.value(c)), ("text",)) for c in varying]
+            cells.append(Cell(f"<code>{_e(job.key)}</code>", ("text",)))
+            rows.append(("" if job.ok else "failed", cells))
+        inputs = json.dumps(self.manifest.get("inputs", {}), indent=2, sort_keys=True, default=str)
+        body = (summary + _table(headers, rows)
+                + f"<details><summary>run inputs (run.json)</summary><pre>{_e(inputs)}</pre></details>")
+        return _section("metadata", anchor, "Run metadata", body, 2)
+
+
+# ------------------------------------------------------------------ entry points
+def default_report_path(run_dir: Path) -> Path:
+    """``reports/<run-id>/index.html`` (``$FIMIC_BENCH_REPORTS`` replaces ``reports``)."""
+    return REPORTS_ROOT / Path(run_dir).name / "index.html"
+
+
+def write_report(run_dir: Path, out: Path | None = None, *, progress: bool = False) -> Path:
+    """Write the HTML report of the run folder ``run_dir`` to ``out`` (default :func:`default_report_path`).
+
+    The file is written atomically; returns its path. Raises
+    :class:`BenchError` when ``run_dir`` is not a results folder.
+    """
+    report = Report.load(Path(run_dir), progress=progress)
+    page = report.html()
+    path = Path(out) if out is not None else default_report_path(run_dir)
+    atomic_write(path, lambda p: p.write_text(page, encoding="utf-8"))
+    return path
+
+
+def cli_report(run: str, *, results_root: Path, out: Path | None, progress: bool = True) -> int:
+    """``python -m bench report [RUN_ID|latest] [--results DIR] [--out PATH]``: write it, print path and size."""
+    path = write_report(find_run(run, results_root), out, progress=progress)
+    print(f"report: {path} ({path.stat().st_size / 1024:.0f} KiB)")
+    return 0

@@ -1,0 +1,314 @@
+"""The matplotlib figures of the run report, each returned as PNG bytes.
+
+Figures are drawn on :class:`matplotlib.figure.Figure` objects with the Agg
+canvas (no pyplot state, no display needed). Volumes are indexed [z, y, x]
+on an :class:`bench.problem.EvalGrid` and already normalised to [0, 1], so
+every figure of volumes shares one colour scale. Each series is named by a
+job label and drawn in the colour the report gave that label, the same in
+every figure.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import LightSource
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+from skimage.measure import marching_cubes
+
+from bench.problem import EvalGrid
+
+DPI = 90
+TRUTH_COLOUR = "black"
+TRUTH_PANEL_COLOUR = "#808080"
+ISO_LEVELS = (0.5, 0.65, 0.8)  # fractions of the normalised intensity
+
+
+@dataclass(frozen=True)
+class Panel:
+    """A normalised volume (values in [0, 1], indexed [z, y, x]) with its label and colour."""
+
+    label: str
+    volume: np.ndarray
+    colour: str
+
+
+def png(fig: Figure) -> bytes:
+    """The figure as PNG bytes."""
+    FigureCanvasAgg(fig)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI, bbox_inches="tight")
+    return buffer.getvalue()
+
+
+def _index(grid: EvalGrid, axis: str, value_um: float) -> int:
+    """Index of the voxel centre along ``axis`` nearest ``value_um``."""
+    return int(np.argmin(np.abs(grid.axis_um(axis) - value_um)))
+
+
+def slices(panels: Sequence[Panel], grid: EvalGrid, *, z_um: float, y_um: float) -> bytes:
+    """XY slice at ``z_um`` (top row) and XZ slice at ``y_um`` (bottom row) of each panel's volume.
+
+    Every panel uses the colour scale [0, 1] of one shared colour bar.
+    """
+    (x0, x1), (y0, y1), (z0, z1) = grid.bounds_um
+    iz, iy = _index(grid, "z", z_um), _index(grid, "y", y_um)
+    n = len(panels)
+    width = 2.6 * n + 1.0
+    fig = Figure(figsize=(width, 5.8))
+    axes = fig.subplots(2, n, squeeze=False)
+    image = None
+    for k, panel in enumerate(panels):
+        top, bottom, volume = axes[0, k], axes[1, k], panel.volume
+        image = top.imshow(volume[iz], origin="lower", extent=(x0, x1, y0, y1), vmin=0, vmax=1, cmap="magma")
+        bottom.imshow(volume[:, iy, :], origin="lower", extent=(x0, x1, z0, z1), vmin=0, vmax=1, cmap="magma")
+        top.set_title(panel.label, fontsize=9, color=panel.colour)
+        top.set_xlabel("x (µm)", fontsize=8)
+        bottom.set_xlabel("x (µm)", fontsize=8)
+        for ax in (top, bottom):
+            ax.tick_params(labelsize=7)
+    axes[0, 0].set_ylabel(f"y (µm), XY at z = {grid.axis_um('z')[iz]:.0f} µm", fontsize=8)
+    axes[1, 0].set_ylabel(f"z (µm), XZ at y = {grid.axis_um('y')[iy]:.0f} µm", fontsize=8)
+    fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8, label="normalised intensity")
+    return png(fig)
+
+
+@dataclass(frozen=True)
+class Series:
+    """One job's tidy table for a line figure, its label and colour."""
+
+    label: str
+    colour: str
+    table: pd.DataFrame
+
+
+@dataclass(frozen=True)
+class ProfileCurve(Series):
+    """One job's x-profiles (columns ``z_um``, ``x_um``, ``recon``) and its FWHM per depth (µm)."""
+
+    fwhm_um: Mapping[float, float]
+
+
+def profiles(curves: Sequence[ProfileCurve], truth: pd.DataFrame | None, truth_fwhm_um: Mapping[float, float],
+             depths_um: Sequence[float]) -> bytes:
+    """x-profiles through the central beamlet at each depth, the truth dashed, FWHM in the legend."""
+    fig = Figure(figsize=(4.2 * len(depths_um), 3.4))
+    axes = fig.subplots(1, len(depths_um), squeeze=False)[0]
+    for ax, z in zip(axes, depths_um):
+        if truth is not None:
+            rows = truth[truth["z_um"] == z]
+            ax.plot(rows["x_um"], rows["truth"], "--", color=TRUTH_COLOUR,
+                    label=f"truth ({_fwhm_text(truth_fwhm_um.get(z))})")
+        for curve in curves:
+            rows = curve.table[curve.table["z_um"] == z]
+            ax.plot(rows["x_um"], rows["recon"], "-", color=curve.colour,
+                    label=f"{curve.label} ({_fwhm_text(curve.fwhm_um.get(z))})")
+        ax.set_title(f"z = {z:g} µm", fontsize=9)
+        ax.set_xlabel("x (µm)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6, title="FWHM", title_fontsize=6)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("normalised intensity", fontsize=8)
+    fig.tight_layout()
+    return png(fig)
+
+
+def _fwhm_text(value: float | None) -> str:
+    return "—" if value is None or not math.isfinite(value) else f"{value:.0f} µm"
+
+
+def isosurfaces(panels: Sequence[Panel], grid: EvalGrid, levels: Sequence[float] = ISO_LEVELS) -> bytes:
+    """Isosurfaces (marching cubes) of each normalised volume: one row per level, one column per volume.
+
+    Each surface is opaque, in its panel's colour, shaded by a light from the
+    upper left, so that nested levels do not blend into one another.
+    """
+    (x0, x1), (y0, y1), (z0, z1) = grid.bounds_um
+    origin = np.array([grid.axis_um(a)[0] for a in "zyx"])
+    spacing = tuple(grid.spacing_um[::-1])  # (dz, dy, dx)
+    light = LightSource(azdeg=315, altdeg=45)
+    fig = Figure(figsize=(2.4 * len(panels), 2.9 * len(levels)))
+    for row, level in enumerate(levels):
+        for col, panel in enumerate(panels):
+            ax = fig.add_subplot(len(levels), len(panels), row * len(panels) + col + 1, projection="3d")
+            volume = panel.volume
+            if volume.min() < level < volume.max():
+                vertices, faces, _, _ = marching_cubes(volume, level, spacing=spacing)
+                xyz = (vertices + origin)[:, ::-1]
+                ax.add_collection3d(Poly3DCollection(xyz[faces], facecolors=panel.colour, edgecolor="none",
+                                                     shade=True, lightsource=light))
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(y0, y1)
+            ax.set_zlim(z0, z1)
+            ax.set_box_aspect((x1 - x0, y1 - y0, z1 - z0))
+            ax.set_title(f"{panel.label}\nlevel {level:g}", fontsize=8)
+            for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+                axis.set_major_locator(MaxNLocator(3))
+            ax.tick_params(labelsize=5, pad=0)
+    return png(fig)
+
+
+INSTANT_STYLES = ("-", "--", ":", "-.")
+
+
+def convergence(series: Sequence[Series], *, with_ssim: bool) -> bytes:
+    """Loss or projection residual (top) and volume SSIM (bottom) against iteration and wall time.
+
+    Each table holds ``instant``, ``iteration``, ``wall_s`` and ``residual``
+    or ``loss`` (and ``ssim`` where measured); instants differ by line style.
+    Iterations use a symmetric-log axis (iteration 0, the start volume, is
+    kept), wall time a log axis.
+    """
+    quantities = ["error", "ssim"] if with_ssim else ["error"]
+    fig = Figure(figsize=(10.5, 3.4 * len(quantities)))
+    axes = fig.subplots(len(quantities), 2, squeeze=False)
+    for row, quantity in enumerate(quantities):
+        for col, x_name in enumerate(("iteration", "wall_s")):
+            ax = axes[row, col]
+            for s in series:
+                column = _error_column(s.table) if quantity == "error" else "ssim"
+                if column is None or column not in s.table:
+                    continue
+                for instant, rows in s.table.groupby("instant"):
+                    rows = rows[["iteration", "wall_s", column]].dropna()
+                    if x_name == "wall_s":
+                        rows = rows[rows["wall_s"] > 0]
+                    if not len(rows):
+                        continue
+                    style = INSTANT_STYLES[int(instant) % len(INSTANT_STYLES)]
+                    ax.plot(rows[x_name], rows[column], style, color=s.colour, marker="." if len(rows) < 30 else None,
+                            label=f"{s.label} ({column}, t{int(instant)})")
+            if x_name == "iteration":
+                ax.set_xscale("symlog", linthresh=1)
+            else:
+                ax.set_xscale("log")
+            if quantity == "error":
+                ax.set_yscale("log")
+                ax.set_ylabel("loss or residual ‖b − Ax‖/‖b‖", fontsize=8)
+            else:
+                ax.set_ylabel("volume SSIM (in-run)", fontsize=8)
+            ax.set_xlabel("iteration" if x_name == "iteration" else "wall time (s)", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3, which="both")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=3, fontsize=7)
+    fig.tight_layout()
+    return png(fig)
+
+
+def _error_column(table: pd.DataFrame) -> str | None:
+    """``loss`` (neural fields) or ``residual`` (classical methods), whichever the history has."""
+    return next((c for c in ("loss", "residual") if c in table and table[c].notna().any()), None)
+
+
+def velocity(series: Sequence[Series], truth_volume: pd.DataFrame | None, analytic: pd.DataFrame | None,
+             coordinate: Callable[[np.ndarray], np.ndarray], coordinate_label: str) -> bytes:
+    """Streamwise velocity u against depth per beamlet: each method, the truth volume's estimate, the flow.
+
+    Tables hold ``beamlet``, ``x0_um``, ``y0_um``, ``z_um``, ``u_um_s`` and
+    ``valid`` (rejected slices are not drawn); ``analytic`` holds
+    ``true_u_um_s``. ``coordinate`` maps z (µm) onto the abscissa.
+    """
+    tables = [s.table for s in series] + [t for t in (truth_volume, analytic) if t is not None]
+    beamlets = sorted(set().union(*(set(t["beamlet"]) for t in tables)))
+    columns = min(3, len(beamlets))
+    rows = math.ceil(len(beamlets) / columns)
+    fig = Figure(figsize=(4.0 * columns, 3.2 * rows))
+    axes = fig.subplots(rows, columns, squeeze=False).ravel()
+    for ax, beamlet in zip(axes, beamlets):
+        if analytic is not None:
+            line = analytic[analytic["beamlet"] == beamlet].sort_values("z_um")
+            ax.plot(coordinate(line["z_um"].to_numpy()), line["true_u_um_s"], "-", color=TRUTH_COLOUR, lw=1.5,
+                    label="flow (advected centre line)")
+        if truth_volume is not None:
+            points = truth_volume[(truth_volume["beamlet"] == beamlet) & truth_volume["valid"]]
+            ax.plot(coordinate(points["z_um"].to_numpy()), points["u_um_s"], "x", color="grey", ms=4,
+                    label="ground-truth volumes")
+        for s in series:
+            points = s.table[(s.table["beamlet"] == beamlet) & s.table["valid"]].sort_values("z_um")
+            ax.plot(coordinate(points["z_um"].to_numpy()), points["u_um_s"], ".-", color=s.colour, ms=3, lw=0.8,
+                    label=s.label)
+        first = next(t for t in tables if beamlet in set(t["beamlet"]))
+        centre = first[first["beamlet"] == beamlet].iloc[0]
+        ax.set_title(f"beamlet {beamlet} at ({centre['x0_um']:.0f}, {centre['y0_um']:.0f}) µm", fontsize=8)
+        ax.set_xlabel(coordinate_label, fontsize=8)
+        ax.set_ylabel("u (µm/s)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    for ax in axes[len(beamlets):]:
+        ax.set_visible(False)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4, fontsize=7)
+    fig.tight_layout()
+    return png(fig)
+
+
+def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, metric: str) -> bytes:
+    """``metric`` against the swept ``key``: one line per column of ``table`` (index: the key's values).
+
+    A numeric index is drawn to scale (log₂ when it spans more than a factor
+    16), any other as evenly spaced categories in the table's order.
+    """
+    fig = Figure(figsize=(6.0, 3.6))
+    ax = fig.subplots()
+    values = list(table.index)
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    x = np.asarray(values, dtype=float) if numeric else np.arange(len(values))
+    for name in table.columns:
+        ax.plot(x, table[name].to_numpy(dtype=float), "o-", color=colours.get(name), label=str(name))
+    if numeric and x.min() > 0 and x.max() / x.min() > 16:
+        ax.set_xscale("log", base=2)
+    if not numeric:
+        ax.set_xticks(x, [str(v) for v in values], rotation=30, ha="right", fontsize=7)
+    ax.set_xlabel(key, fontsize=8)
+    ax.set_ylabel(metric, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return png(fig)
+
+
+def study_heatmap(table: pd.DataFrame, *, rows: str, columns: str, metric: str) -> bytes:
+    """A 2-D grid of ``metric`` (index: ``rows`` values, columns: ``columns`` values), values written in."""
+    data = table.to_numpy(dtype=float)
+    fig = Figure(figsize=(1.0 + 0.9 * data.shape[1], 1.0 + 0.5 * data.shape[0]))
+    ax = fig.subplots()
+    image = ax.imshow(data, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(data.shape[1]), [str(c) for c in table.columns], fontsize=7)
+    ax.set_yticks(range(data.shape[0]), [str(r) for r in table.index], fontsize=7)
+    ax.set_xlabel(columns, fontsize=8)
+    ax.set_ylabel(rows, fontsize=8)
+    finite = data[np.isfinite(data)]
+    middle = (finite.min() + finite.max()) / 2 if finite.size else 0.0
+    for (i, j), value in np.ndenumerate(data):
+        if math.isfinite(value):
+            ax.text(j, i, f"{value:.3g}", ha="center", va="center", fontsize=7,
+                    color="black" if value > middle else "white")
+    fig.colorbar(image, ax=ax, label=metric)
+    fig.tight_layout()
+    return png(fig)
+
+
+def time_bars(labels: Sequence[str], seconds: Sequence[float], colours: Sequence[str]) -> bytes:
+    """Horizontal bars of each job's wall time (s)."""
+    fig = Figure(figsize=(6.5, 0.8 + 0.28 * len(labels)))
+    ax = fig.subplots()
+    y = np.arange(len(labels))
+    ax.barh(y, seconds, color=colours)
+    ax.set_yticks(y, labels, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("wall time per job (s)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    return png(fig)

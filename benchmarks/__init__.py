@@ -1,0 +1,50 @@
+"""asv benchmarks of FIMic-Bench (how to run them: docs/benchmarking.md).
+
+This package also builds the small inputs the benchmark modules share: a
+two-instant Poiseuille problem rendered in memory (one Monte Carlo batch per
+instant, binned elemental images, a coarse eval grid), so that every
+benchmark's setup takes seconds, not the minutes of a real dataset build.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from bench.geometry import FIMicGeometry
+from bench.problem import Problem
+from bench.registry import default_registry
+from bench.synthesis import ground_truth, render_instant
+
+POINTS_PER_BEAMLET = 10_000  # one Monte Carlo batch per instant
+
+
+@lru_cache(maxsize=None)
+def poiseuille_problem(binning: int = 8, grid: int = 32) -> Problem:
+    """The ``poiseuille`` dataset (t = 0 and 0.1 s) rendered in memory: EIs binned ``binning``×, truth on ``grid``³.
+
+    The same rendering and ground truth as :func:`bench.dataset_store.write_synthetic`,
+    with a single batch of points per beamlet and without the 16-bit files.
+    """
+    dataset = default_registry().get("datasets", "poiseuille")
+    params = dataset.make_params("quick", {"grid": grid, "batch_points": POINTS_PER_BEAMLET,
+                                           "max_points": POINTS_PER_BEAMLET})
+    case = dataset().case(params)
+    geometry = FIMicGeometry.default()
+    beamlets = params.beamlet_array()
+    eval_grid = params.eval_grid()
+    images, truth = [], []
+    for t in case.times_s:
+        rendering = render_instant(beamlets, geometry, params=params, transport=case.transport(t))
+        images.append(FIMicGeometry.bin_image(rendering.views.astype(np.float32), binning))
+        truth.append(ground_truth(beamlets, eval_grid, flow=case.flow, t_s=t, max_step_s=case.max_step_s))
+    return Problem(
+        dataset="poiseuille",
+        geometry=geometry.binned(binning),
+        images=np.stack(images).astype(np.float32),
+        times_s=np.asarray(case.times_s, dtype=np.float64),
+        eval_grid=eval_grid,
+        ground_truth=np.stack(truth).astype(np.float32),
+        beamlets=beamlets.beamlets,
+    )

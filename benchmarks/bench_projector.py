@@ -1,0 +1,31 @@
+"""Shift-and-add projector: forward A·x and adjoint Aᵀ·y of all 19 views (DESIGN.md §4)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bench.beamlets import BeamletArray
+from bench.geometry import FIMicGeometry
+from bench.projector import ShiftAddProjector
+
+
+class ShiftAddProjection:
+    """A volume of the six beamlets on the projector's isotropic grid, EIs binned 8× or 4×."""
+
+    params = [8, 4]
+    param_names = ["binning"]
+
+    def setup(self, binning: int) -> None:
+        geometry = FIMicGeometry.default().binned(binning)
+        nz = round(1800.0 / geometry.um_per_px)  # isotropic voxels over the 1800 µm depth
+        self.projector = ShiftAddProjector(geometry, nz)
+        points = self.projector.grid.points_um()
+        self.volume = BeamletArray.grid().intensity(points).astype(np.float32)
+        self.images = self.projector.forward(self.volume)  # also loads the compiled kernels
+        self.projector.adjoint(self.images)
+
+    def time_forward(self, binning: int) -> None:
+        self.projector.forward(self.volume)
+
+    def time_adjoint(self, binning: int) -> None:
+        self.projector.adjoint(self.images)

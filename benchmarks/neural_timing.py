@@ -1,0 +1,88 @@
+"""Seconds per FluidNeRF training iteration: hash reference, hash fast path, Fourier.
+
+A plain script for figures and docs (not part of the test suite)::
+
+    .venv/bin/python benchmarks/neural_timing.py [--iterations 10] [--fourier-iterations 3]
+
+Each iteration is :func:`bench.neural.train.training_step` at the thesis
+sizes: 2048 rays × 64 samples (Table 3.1), the ``paper`` networks (hash:
+Table 4.3, L = 12, F = 2, T = 2¹⁹, N 64…512, MLP 3 × 64; Fourier: 12
+frequencies, MLP 12 × 400), Adam. The problem is the 19 default views at
+binning 4 with uniform random pixel values: an iteration's cost does not
+depend on them. One warm-up iteration (kernel compilation, first-touch
+allocation) is not timed; the median over the timed iterations is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from bench.geometry import FIMicGeometry
+from bench.neural.field import seeded_field
+from bench.neural.train import TrainingData, make_optimizer, training_step
+from bench.problem import EvalGrid, Problem
+from bench.registry import default_registry
+
+RAYS = 2048  # Table 3.1
+SAMPLES = 64  # Table 3.1
+
+
+def timing_problem(binning: int = 4) -> Problem:
+    """19 views, 2 instants, random images on the default box (values do not matter for timing)."""
+    geometry = FIMicGeometry.default().binned(binning)
+    n = geometry.ei_size_px
+    images = np.random.default_rng(0).random((2, len(geometry.view_numbers), n, n), dtype=np.float32)
+    return Problem("timing", geometry, images, np.array([0.0, 0.1]), EvalGrid((16, 16, 16)))
+
+
+def seconds_per_iteration(method: str, overrides: dict, problem: Problem, iterations: int) -> float:
+    """Median wall time of ``iterations`` training steps of ``method``'s paper network."""
+    cls = default_registry().get("methods", method)
+    instance = cls(cls.make_params("paper", {"rays": RAYS, "samples": SAMPLES, **overrides}))
+    p = instance.params
+    make_encoding, _ = instance.encoding()
+    field = seeded_field(make_encoding, p.depth, p.width, problem.eval_grid.bounds_um, p.seed)
+    data = TrainingData.from_problem(problem, torch.device("cpu"))
+    field.set_output_level(float(data.targets.mean()))
+    optimizer = make_optimizer(field, p.learning_rate)
+    generator = torch.Generator().manual_seed(p.seed)
+    times = []
+    for _ in range(iterations + 1):
+        start = time.perf_counter()
+        training_step(field, optimizer, data, p.rays, p.samples, generator)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times[1:])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--iterations", type=int, default=10, help="timed iterations per hash variant")
+    parser.add_argument("--fourier-iterations", type=int, default=3, help="timed iterations of the 12 × 400 MLP")
+    args = parser.parse_args()
+    problem = timing_problem()
+    rows = [
+        ("hash reference (pure PyTorch)", seconds_per_iteration("hash", {"implementation": "reference"},
+                                                                problem, args.iterations)),
+        ("hash fast (numba kernels)", seconds_per_iteration("hash", {"implementation": "fast"},
+                                                            problem, args.iterations)),
+        ("fourier (12 × 400 MLP)", seconds_per_iteration("fourier", {}, problem, args.fourier_iterations)),
+    ]
+    print(f"{RAYS} rays × {SAMPLES} samples per iteration, paper networks, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}")
+    for name, seconds in rows:
+        print(f"  {name:32s} {seconds:8.3f} s/iteration   4000 iterations: {4000 * seconds / 60:7.1f} min")
+    reference, fast, fourier = (s for _, s in rows)
+    print(f"  reference / fast   = {reference / fast:6.2f}")
+    print(f"  fourier / fast     = {fourier / fast:6.2f}")
+    print(f"  fourier / reference = {fourier / reference:6.2f}")
+
+
+if __name__ == "__main__":
+    main()

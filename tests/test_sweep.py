@@ -1,0 +1,160 @@
+"""Studies and sweeps: parsing, bad study files, local and Ray executors, resume."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import textwrap
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from bench import cli, sweep
+from bench.study import StudyError, load_study
+
+ROOT = Path(__file__).resolve().parent.parent
+
+TINY = """
+title = "tiny 2 x 2"
+methods = ["sart"]
+datasets = ["poiseuille"]
+metric = "ssim"
+instant = 1
+rows = "sart.iterations"
+columns = "sart.relaxation"
+
+[fixed]
+"poiseuille.grid" = 24
+"poiseuille.max_points" = 10000
+"problem.binning" = 8
+views = "9,10,11,14,15"
+
+[grid]
+"sart.iterations" = [1, 2]
+"sart.relaxation" = [0.5, 1.0]
+"""
+
+
+def _study(tmp_path: Path, text: str = TINY) -> Path:
+    path = tmp_path / "tiny.toml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def _args(study: Path, tmp_path: Path, **kw) -> argparse.Namespace:
+    base = dict(study=study, profile="quick", executor="local", workers=1, address=None, cpus_per_job=1.0,
+                device="cpu", out=tmp_path / "results", data=tmp_path / "data", quiet=True, report=False)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def _rows(tmp_path: Path) -> pd.DataFrame:
+    (run,) = [p for p in (tmp_path / "results").iterdir() if p.is_dir()]
+    table = pd.read_parquet(run / "results.parquet")
+    return table.sort_values(["study_labels", "instant"]).reset_index(drop=True)
+
+
+def test_every_shipped_study_expands():
+    for path in sorted((ROOT / "studies").glob("*.toml")):
+        study = load_study(path)
+        assert study.points(), path
+
+
+def test_views_study_matches_table_4_2():
+    study = load_study(ROOT / "studies" / "views.toml")
+    counts = [len(p.views) if p.views else 19 for p in study.points()]
+    assert counts == [1, 3, 5, 7, 9, 11, 16, 19]
+
+
+def test_one_at_a_time_varies_a_single_key():
+    study = load_study(ROOT / "studies" / "encoding_one_at_a_time.toml")
+    points = study.points()
+    assert all(len(p.labels) == 1 for p in points)
+    assert len(points) == sum(len(v) for v in study.grid.values())
+    assert all(p.overrides["hash.levels"] == 16 for p in points if "hash.levels" not in p.labels)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("methods=['sart']\ndatasets=['poiseuille']\ncolour='red'\n[grid]\n'sart.iterations'=[1]", "unknown key"),
+        ("methods=['sart']\ndatasets=['poiseuille']\n[grid]", "empty"),
+        ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\n'sart.iterations'=[]", "empty"),
+        ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\nviews=['9,10,42']", "do not exist"),
+        ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\niterations=[1]", "<plugin>.<param>"),
+        ("methods=['sart'\n", "not valid TOML"),
+    ],
+)
+def test_bad_study_files(tmp_path, text, message, capsys):
+    path = _study(tmp_path, text)
+    with pytest.raises(StudyError, match=message):
+        load_study(path).points()
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "r"), "--data", str(tmp_path / "d")]) == 2
+    assert message.split()[0] in capsys.readouterr().err
+
+
+def test_unknown_parameter_in_study_is_a_usage_error(tmp_path, capsys):
+    path = _study(tmp_path, TINY.replace('"sart.relaxation" = [0.5, 1.0]', '"sart.relax" = [0.5]'))
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "r"), "--data", str(tmp_path / "d")]) == 2
+    assert "unknown parameter 'relax'" in capsys.readouterr().err
+
+
+def test_local_sweep_runs_resumes_and_prints_the_table(tmp_path, capsys, monkeypatch):
+    path = _study(tmp_path)
+    assert sweep.cli_sweep(_args(path, tmp_path)) == 0
+    out = capsys.readouterr().out
+    assert "4 job(s) computed" in out and "tiny 2 x 2" in out
+    rows = _rows(tmp_path)
+    assert len(rows) == 8 and (rows["status"] == "ok").all()
+    labels = {json.dumps(json.loads(t), sort_keys=True) for t in rows["study_labels"]}
+    assert len(labels) == 4
+    assert set(rows["views"]) == {"9,10,11,14,15"} and set(rows["binning"]) == {8}
+
+    calls = []
+    monkeypatch.setattr(sweep, "execute", lambda spec: calls.append(spec) or spec.job_key)
+    assert sweep.cli_sweep(_args(path, tmp_path)) == 0
+    assert calls == [] and "0 job(s) computed, 4 already stored" in capsys.readouterr().out
+
+
+def test_interrupted_sweep_recomputes_nothing_stored(tmp_path, monkeypatch):
+    path = _study(tmp_path)
+    real = sweep.execute
+    done = []
+
+    def flaky(spec):
+        if len(done) == 2:
+            raise KeyboardInterrupt
+        done.append(real(spec))
+        return done[-1]
+
+    monkeypatch.setattr(sweep, "execute", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.cli_sweep(_args(path, tmp_path))
+    again = []
+    monkeypatch.setattr(sweep, "execute", lambda spec: again.append(spec.job_key) or real(spec))
+    assert sweep.cli_sweep(_args(path, tmp_path)) == 0
+    assert len(again) == 2 and not set(again) & set(done)
+
+
+def test_ray_executor_gives_the_same_rows_as_local(tmp_path):
+    pytest.importorskip("ray", reason="Ray is an optional extra: pip install '.[ray]'")
+    path = _study(tmp_path)
+    local_dir, ray_dir = tmp_path / "local", tmp_path / "ray"
+    for folder in (local_dir, ray_dir):
+        folder.mkdir()
+    assert sweep.cli_sweep(_args(path, local_dir, data=tmp_path / "data")) == 0
+    assert sweep.cli_sweep(_args(path, ray_dir, data=tmp_path / "data", executor="ray", workers=2)) == 0
+    columns = ["method", "study_labels", "instant", "ssim", "psnr_db", "nrmse", "iterations", "job_key"]
+    local, remote = _rows(local_dir)[columns], _rows(ray_dir)[columns]
+    pd.testing.assert_frame_equal(local, remote, check_exact=False, rtol=1e-6)
+
+
+def test_unreachable_ray_address_is_a_clear_error(tmp_path, capsys):
+    pytest.importorskip("ray", reason="Ray is an optional extra: pip install '.[ray]'")
+    path = _study(tmp_path)
+    code = cli.main(["sweep", str(path), "--executor", "ray", "--address", "127.0.0.1:1",
+                     "--out", str(tmp_path / "r"), "--data", str(tmp_path / "d"), "--quiet"])
+    assert code == 2
+    assert "cannot reach a Ray cluster" in capsys.readouterr().err
+    parts = list((tmp_path / "r").glob("*/parts/*.parquet"))
+    assert parts == []
