@@ -1,0 +1,504 @@
+"""Training of a FluidNeRF field on the elemental images of a problem (thesis §3.1.5).
+
+Each iteration draws ``rays`` random (instant, pixel) pairs over all views
+and instants, renders them with ``samples`` jittered samples per ray and
+takes an Adam step on the mean squared error against the measured pixels
+(Eq. 3.3 up to the constant factor 1/R, to which Adam is insensitive); the
+learning rate decays exponentially by the factor ``lr_decay`` over
+``iterations``. One network represents every instant (time concatenated to
+the encoded position).
+
+Images are divided by their maximum over all instants and views (one scale),
+so the targets lie in [0, 1]; the returned volumes are multiplied back and
+are in image intensity per µm of depth (a ray's Σ E·Δz reproduces its pixel).
+Before the first step the field's output bias is set so that it renders the
+mean training pixel (:meth:`NeuralField.set_output_level`).
+
+A regular lattice of pixels (every ``stride``-th pixel along both axes of
+every EI, at most 32 × 32 per EI) is held out of training; its rendered
+sub-images give the projection SSIM and NRMSE of the history, every
+``eval_every`` iterations, with the volume SSIM/NRMSE on an eval grid
+subsampled to at most 64³ when ground truth exists. ``wall_s`` counts
+training time only (evaluation excluded; its total is ``info["eval_s"]``).
+
+With a checkpoint folder the state (model, optimiser, scheduler, sampling RNG,
+iteration, history, elapsed time) is saved atomically at every evaluation
+and when training stops, in a file named after a fingerprint of the
+parameters and the problem; a later run with the same inputs resumes from
+it and continues the same loss curve. A non-finite loss (or parameters)
+stops training without overwriting the last good checkpoint and raises
+:class:`TrainingDiverged`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+import torch
+from skimage.metrics import structural_similarity
+from torch import nn
+from tqdm.auto import tqdm
+
+from bench.errors import BenchError, DatasetError, ParameterError
+from bench.neural.field import NeuralField
+from bench.neural.rays import RayTable
+from bench.neural.render import render
+from bench.problem import EvalGrid, Problem, Reconstruction
+
+HOLDOUT_MAX_SIDE = 32  # held-out sub-image side per EI, px
+METRIC_GRID_MAX_SIDE = 64  # side of the subsampled eval grid used for in-training volume metrics
+RENDER_CHUNK_RAYS = 4096
+GRID_CHUNK_POINTS = 1 << 18
+# Adam as in instant-NGP (Müller et al. 2022): β₂ = 0.99, ε = 1e-15; the same for every encoding.
+ADAM_BETAS = (0.9, 0.99)
+ADAM_EPS = 1e-15
+# Parameters that do not change the training trajectory, left out of the checkpoint fingerprint.
+NOT_FINGERPRINTED = ("time_budget_s", "checkpoint_dir", "eval_every")
+
+
+class TrainingDiverged(BenchError):
+    """The training loss (or a parameter) became NaN or infinite.
+
+    ``reconstruction`` holds the history up to the failure and
+    ``info["failed"] = True`` with the ``reason``; its volumes are NaN. The
+    last good checkpoint (``checkpoint``) is kept.
+    """
+
+    def __init__(self, reason: str, reconstruction: Reconstruction, checkpoint: Path | None) -> None:
+        where = f"; the last good checkpoint is {checkpoint}" if checkpoint else ""
+        super().__init__(f"{reason}{where}: lower learning_rate or check the images for NaN/inf")
+        self.reason = reason
+        self.reconstruction = reconstruction
+        self.checkpoint = checkpoint
+
+
+@dataclass(frozen=True)
+class TrainingParams:
+    """Training settings shared by the neural methods (thesis Tables 3.1, 4.1)."""
+
+    rays: int = 2048  # rays per iteration, Table 3.1
+    samples: int = 64  # samples per ray, Table 3.1
+    learning_rate: float = 1e-4  # Table 3.1
+    lr_decay: float = 0.1  # learning rate after `iterations`, relative to the start (exponential decay)
+    iterations: int = 4000  # §3.1.5
+    time_budget_s: float | None = None  # stop (and checkpoint) once training took this long
+    eval_every: int = 100  # iterations between held-out / volume metrics and checkpoints
+    seed: int = 0
+    device: str = "cpu"  # "cpu" or "cuda"
+    checkpoint_dir: str | None = None  # folder for resumable checkpoints (None: none written)
+
+    def __post_init__(self) -> None:
+        positive = {"rays": self.rays, "samples": self.samples, "iterations": self.iterations,
+                    "eval_every": self.eval_every}
+        for name, value in positive.items():
+            if value < 1:
+                raise ParameterError(f"{name} must be ≥ 1, not {value}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ParameterError(f"learning_rate must be a positive number, not {self.learning_rate}")
+        if not 0 < self.lr_decay <= 1:
+            raise ParameterError(f"lr_decay is the final/initial learning-rate ratio, in (0, 1]; not {self.lr_decay}")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ParameterError(f"time_budget_s must be > 0 s (or none), not {self.time_budget_s}")
+        check_device(self.device)
+
+
+def check_device(device: str) -> None:
+    """Raise :class:`ParameterError` unless ``device`` is ``cpu`` or an available ``cuda``."""
+    if device == "cpu":
+        return
+    if device == "cuda" or device.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise ParameterError("device=cuda requested but this torch has no usable CUDA device; use device=cpu")
+        return
+    raise ParameterError(f"device must be 'cpu' or 'cuda', not {device!r}")
+
+
+# --------------------------------------------------------------------- data
+@dataclass
+class TrainingData:
+    """Targets and rays of a problem, on the training device.
+
+    ``targets`` (n_instants, n_views·h·w) are the images over ``image_scale``;
+    ``train_pixels`` the pixel indices (into the flattened (view, v, u) order)
+    whose rays cross the box and are not held out; ``holdout_pixels`` the
+    lattice of held-out pixels, forming sub-images of ``holdout_shape``
+    (n_views, hh, ww).
+    """
+
+    rays: RayTable
+    targets: torch.Tensor
+    times: torch.Tensor
+    image_scale: float
+    train_pixels: torch.Tensor
+    holdout_pixels: torch.Tensor
+    holdout_shape: tuple[int, int, int]
+    holdout_stride: int
+    rays_outside_box: int
+
+    @classmethod
+    def from_problem(cls, problem: Problem, device: torch.device) -> "TrainingData":
+        images = np.asarray(problem.images, dtype=np.float32)
+        if images.shape[1] == 0:
+            raise DatasetError("the problem has no views: choose a non-empty view subset")
+        if not np.isfinite(images).all():
+            raise DatasetError("the images hold NaN or infinite values: rebuild or clean the dataset")
+        scale = float(images.max())
+        if not scale > 0:
+            raise DatasetError("the images are all zero (or negative): nothing to reconstruct")
+        n_instants, n_views, h, w = images.shape
+        rays = RayTable.from_geometry(problem.geometry, (h, w), problem.eval_grid.bounds_um)
+        stride = max(4, math.ceil(max(h, w) / HOLDOUT_MAX_SIDE))
+        lattice = np.zeros((h, w), dtype=bool)
+        lattice[stride // 2 :: stride, stride // 2 :: stride] = True
+        holdout = torch.from_numpy(np.broadcast_to(lattice, (n_views, h, w)).ravel().copy())
+        train = rays.hit & ~holdout
+        if not bool(train.any()):
+            raise DatasetError(
+                "no pixel ray crosses the measurement box: check the calibration, the view subset and "
+                "the eval grid bounds"
+            )
+        times = np.asarray(problem.times_s, dtype=np.float64)
+        span = times.max() - times.min()
+        t_norm = (times - times.min()) / span if span > 0 else np.zeros_like(times)
+        hh, ww = lattice[stride // 2 :: stride].shape[0], lattice[0, stride // 2 :: stride].shape[0]
+        return cls(
+            rays=_to_device(rays, device),
+            targets=torch.from_numpy(images.reshape(n_instants, -1) / scale).to(device),
+            times=torch.tensor(t_norm, dtype=torch.float32, device=device),
+            image_scale=scale,
+            train_pixels=torch.nonzero(train).ravel().to(device),
+            holdout_pixels=torch.nonzero(holdout).ravel().to(device),
+            holdout_shape=(n_views, hh, ww),
+            holdout_stride=stride,
+            rays_outside_box=int((~rays.hit).sum()),
+        )
+
+    @property
+    def n_instants(self) -> int:
+        return int(self.targets.shape[0])
+
+    def view_of(self, pixels: torch.Tensor) -> torch.Tensor:
+        _, h, w = self.rays.shape
+        return torch.div(pixels, h * w, rounding_mode="floor")
+
+
+def _to_device(rays: RayTable, device: torch.device) -> RayTable:
+    return dataclasses.replace(
+        rays, **{f.name: getattr(rays, f.name).to(device) for f in dataclasses.fields(rays) if f.name != "shape"}
+    )
+
+
+def render_pixels(
+    field: nn.Module, data: TrainingData, pixels: torch.Tensor, instants: torch.Tensor, samples: int,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Rendered normalised intensities of ``pixels`` at ``instants`` (both (R,) on the device)."""
+    r = data.rays
+    views = data.view_of(pixels)
+    return render(
+        field, r.x0_um[pixels], r.y0_um[pixels], r.a_x[views], r.a_y[views],
+        r.z_near_um[pixels], r.z_far_um[pixels], data.times[instants], samples, generator,
+    )
+
+
+# ------------------------------------------------------------------ metrics
+def _ssim(a: np.ndarray, b: np.ndarray, data_range: float) -> float:
+    """Wang et al. SSIM (Gaussian window σ = 1.5); NaN when the image is smaller than the window."""
+    if min(a.shape) < 11:
+        return float("nan")
+    return float(structural_similarity(
+        a, b, data_range=data_range, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
+    ))
+
+
+def _minmax(volume: np.ndarray) -> np.ndarray:
+    lo, hi = float(volume.min()), float(volume.max())
+    return (volume - lo) / (hi - lo) if hi > lo else np.zeros_like(volume)
+
+
+@torch.no_grad()
+def holdout_metrics(field: nn.Module, data: TrainingData, samples: int) -> list[dict[str, float]]:
+    """Projection SSIM (mean over views) and NRMSE on the held-out sub-images, one dict per instant."""
+    out = []
+    for instant in range(data.n_instants):
+        pixels = data.holdout_pixels
+        predicted = torch.cat([
+            render_pixels(field, data, chunk, torch.full_like(chunk, instant), samples)
+            for chunk in pixels.split(RENDER_CHUNK_RAYS)
+        ]).cpu().numpy().reshape(data.holdout_shape)
+        target = data.targets[instant, pixels].cpu().numpy().reshape(data.holdout_shape)
+        span = float(target.max() - target.min()) or 1.0
+        if min(data.holdout_shape[1:]) >= 7:
+            ssim = float(np.mean([
+                structural_similarity(t, p, data_range=span, win_size=7) for t, p in zip(target, predicted)
+            ]))
+        else:
+            ssim = float("nan")
+        nrmse = float(np.sqrt(np.mean((predicted - target) ** 2)) / span)
+        out.append({"proj_ssim": ssim, "proj_nrmse": nrmse})
+    return out
+
+
+def volume_metrics(volume: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """SSIM and NRMSE of a volume against the truth after min-max normalisation of both."""
+    a, b = _minmax(volume.astype(np.float64)), _minmax(truth.astype(np.float64))
+    return {"ssim": _ssim(a, b, 1.0), "nrmse": float(np.sqrt(np.mean((a - b) ** 2)))}
+
+
+@torch.no_grad()
+def evaluate_grid(
+    field: nn.Module, eval_grid: EvalGrid, t: float, device: torch.device, stride: tuple[int, int, int] = (1, 1, 1)
+) -> np.ndarray:
+    """E (nz', ny', nx') on the voxel centres ``[::sz, ::sy, ::sx]`` of ``eval_grid``, in chunks of z-slabs."""
+    zs, ys, xs = (torch.tensor(eval_grid.axis_um(a)[::s], dtype=torch.float32, device=device)
+                  for a, s in zip("zyx", stride))
+    slab = max(1, GRID_CHUNK_POINTS // (len(ys) * len(xs)))
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    out = []
+    for z_chunk in zs.split(slab):
+        zz = z_chunk[:, None, None].expand(-1, *yy.shape)
+        points = torch.stack([xx.expand_as(zz), yy.expand_as(zz), zz], dim=-1).reshape(-1, 3)
+        values = field(points, torch.full((points.shape[0],), t, device=device))
+        out.append(values.reshape(zz.shape).cpu())
+    return torch.cat(out).numpy()
+
+
+def metric_stride(shape: tuple[int, int, int]) -> tuple[int, int, int]:
+    """Subsampling per axis that brings the eval grid to at most 64 voxels a side."""
+    return tuple(max(1, math.ceil(n / METRIC_GRID_MAX_SIDE)) for n in shape)
+
+
+# ----------------------------------------------------------------- one step
+def make_optimizer(field: nn.Module, learning_rate: float) -> torch.optim.Adam:
+    """Adam over every parameter of the field (β = (0.9, 0.99), ε = 1e-15 as in instant-NGP).
+
+    The fused kernel (same update, one pass over the 12 M table entries:
+    10 ms instead of 50 ms on this 2-core CPU) where this torch has it.
+    """
+    try:
+        return torch.optim.Adam(field.parameters(), lr=learning_rate, betas=ADAM_BETAS, eps=ADAM_EPS, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(field.parameters(), lr=learning_rate, betas=ADAM_BETAS, eps=ADAM_EPS)
+
+
+def training_step(
+    field: nn.Module, optimizer: torch.optim.Optimizer, data: TrainingData, rays: int, samples: int,
+    generator: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Draw ``rays`` random (instant, pixel) pairs, render them and take one optimiser step.
+
+    Returns the loss (mean squared error, detached), the squared errors (R,)
+    and the instants (R,). The step is skipped when the loss is not finite.
+    """
+    device = data.targets.device
+    instants = torch.randint(data.n_instants, (rays,), generator=generator).to(device)
+    pick = torch.randint(len(data.train_pixels), (rays,), generator=generator).to(device)
+    pixels = data.train_pixels[pick]
+    predicted = render_pixels(field, data, pixels, instants, samples, generator)
+    squared = (predicted - data.targets[instants, pixels]) ** 2
+    loss = squared.mean()
+    if bool(torch.isfinite(loss)):
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    return loss.detach(), squared.detach(), instants
+
+
+# --------------------------------------------------------------- checkpoint
+def fingerprint(method: str, params: Any, problem: Problem, implementation: str) -> str:
+    """Hash of everything that determines the training trajectory."""
+    settings = {k: v for k, v in dataclasses.asdict(params).items() if k not in NOT_FINGERPRINTED}
+    h = hashlib.sha256(json.dumps({"method": method, "params": settings, "implementation": implementation},
+                                  sort_keys=True, default=str).encode())
+    h.update(np.ascontiguousarray(problem.images, dtype=np.float32).tobytes())
+    h.update(np.asarray(problem.times_s, dtype=np.float64).tobytes())
+    geometry = problem.geometry
+    h.update(json.dumps([geometry.view_numbers, geometry.px_per_um, geometry.binning,
+                         [dataclasses.astuple(v) for v in geometry.used_views],
+                         problem.eval_grid.bounds_um, problem.eval_grid.shape,
+                         problem.ground_truth is not None]).encode())
+    return h.hexdigest()[:16]
+
+
+def _save_atomic(state: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _finite(model: nn.Module) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+
+# ----------------------------------------------------------------- training
+def train_field(
+    problem: Problem,
+    field: NeuralField,
+    params: TrainingParams,
+    *,
+    method: str,
+    implementation: str,
+    stop_after: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    show_progress: bool = True,
+) -> Reconstruction:
+    """Train ``field`` on ``problem`` and return its volumes on the eval grid.
+
+    ``stop_after`` ends this call after that many iterations (with a
+    checkpoint), as an interrupted job would; ``progress(iteration, total)``
+    is called after every iteration. Raises :class:`TrainingDiverged` on a
+    non-finite loss and :class:`ParameterError` when ``time_budget_s`` is too
+    short for a single iteration.
+    """
+    device = torch.device(params.device)
+    data = TrainingData.from_problem(problem, device)
+    field.set_output_level(float(data.targets[:, data.train_pixels].mean()))
+    field = field.to(device)
+    optimizer = make_optimizer(field, params.learning_rate)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=params.lr_decay ** (1.0 / params.iterations))
+    generator = torch.Generator().manual_seed(params.seed + 1)
+    rows: list[dict[str, float]] = []
+    iteration, train_s = 0, 0.0
+    truth = problem.ground_truth
+    stride = metric_stride(problem.eval_grid.shape)
+    truth_small = None if truth is None else truth[:, ::stride[0], ::stride[1], ::stride[2]]
+
+    checkpoint = None
+    resumed_from = None
+    if params.checkpoint_dir is not None:
+        checkpoint = Path(params.checkpoint_dir) / f"{method}-{fingerprint(method, params, problem, implementation)}.pt"
+        if checkpoint.exists():
+            state = torch.load(checkpoint, map_location=device, weights_only=True)
+            field.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            generator.set_state(state["generator"])
+            iteration, train_s, rows = state["iteration"], state["train_s"], list(state["history"])
+            resumed_from = iteration
+
+    def save() -> None:
+        if checkpoint is not None:
+            _save_atomic({"model": field.state_dict(), "optimizer": optimizer.state_dict(),
+                          "scheduler": scheduler.state_dict(), "generator": generator.get_state(),
+                          "iteration": iteration, "train_s": train_s, "history": rows}, checkpoint)
+
+    eval_s = 0.0
+
+    def evaluate() -> None:
+        nonlocal eval_s
+        start = time.perf_counter()
+        field.eval()
+        projection = holdout_metrics(field, data, params.samples)
+        for instant, values in enumerate(projection):
+            row = rows[-data.n_instants + instant]
+            row.update(values)
+            if truth_small is not None:
+                small = evaluate_grid(field, problem.eval_grid, float(data.times[instant]), device, stride)
+                row.update(volume_metrics(small, truth_small[instant]))
+        field.train()
+        eval_s += time.perf_counter() - start
+
+    instants_index = torch.arange(data.n_instants, device=device)
+    calls = 0
+    stopped = "completed"
+    bar = tqdm(total=params.iterations, initial=iteration, desc=method, disable=not show_progress, leave=False)
+    try:
+        while iteration < params.iterations:
+            if stop_after is not None and calls >= stop_after:
+                stopped = "stop_after"
+                break
+            if params.time_budget_s is not None and train_s >= params.time_budget_s:
+                stopped = "time_budget"
+                break
+            start = time.perf_counter()
+            lr = optimizer.param_groups[0]["lr"]
+            loss, squared, instants = training_step(field, optimizer, data, params.rays, params.samples, generator)
+            if not bool(torch.isfinite(loss)):
+                reason = f"training loss became {loss.item()} at iteration {iteration + 1}"
+                raise _diverged(reason, problem, rows, iteration, params, checkpoint)
+            scheduler.step()
+            per_instant = torch.zeros(data.n_instants, device=device).index_add_(0, instants, squared)
+            counts = torch.bincount(instants, minlength=data.n_instants).clamp(min=1)
+            per_instant = (per_instant / counts).cpu().numpy()
+            iteration += 1
+            calls += 1
+            train_s += time.perf_counter() - start
+            for instant in instants_index.tolist():
+                rows.append({"instant": instant, "iteration": iteration, "wall_s": train_s,
+                             "loss": float(per_instant[instant]), "lr": lr})
+            if iteration % params.eval_every == 0 or iteration == params.iterations:
+                if not _finite(field):
+                    reason = f"a network parameter became NaN or infinite at iteration {iteration}"
+                    raise _diverged(reason, problem, rows, iteration, params, checkpoint)
+                evaluate()
+                save()
+            if (params.time_budget_s is not None and calls == 1 and resumed_from is None
+                    and train_s > params.time_budget_s and iteration < params.iterations):
+                raise ParameterError(
+                    f"time_budget_s={params.time_budget_s:g} s is too small: one training iteration took "
+                    f"{train_s:.2f} s; allow at least {10 * train_s:.0f} s or lower rays/samples"
+                )
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3e}")
+            if progress is not None:
+                progress(iteration, params.iterations)
+    finally:
+        bar.close()
+    if stopped != "completed" and _finite(field):
+        if rows and "proj_ssim" not in rows[-1]:
+            evaluate()
+        save()
+
+    start = time.perf_counter()
+    volumes = np.stack([
+        evaluate_grid(field, problem.eval_grid, float(t), device) for t in data.times.tolist()
+    ]).astype(np.float32) * np.float32(data.image_scale)
+    eval_s += time.perf_counter() - start
+    info = _info(data, params, implementation, checkpoint, resumed_from, field)
+    info.update({"stopped": stopped, "train_s": train_s, "eval_s": eval_s,
+                 "seconds_per_iteration": train_s / iteration if iteration else float("nan")})
+    return Reconstruction(volumes=volumes, history=_history(rows), iterations=iteration,
+                          device=str(device), info=info)
+
+
+def _history(rows: list[dict[str, float]]) -> pd.DataFrame:
+    columns = ["instant", "iteration", "wall_s", "loss", "lr", "proj_ssim", "proj_nrmse", "ssim", "nrmse"]
+    frame = pd.DataFrame(rows, columns=columns)
+    return frame.astype({"instant": "int64", "iteration": "int64"})
+
+
+def _info(data: TrainingData, params: TrainingParams, implementation: str, checkpoint: Path | None,
+          resumed_from: int | None, field: nn.Module) -> dict[str, Any]:
+    return {
+        "failed": False,
+        "implementation": implementation,
+        "n_parameters": int(sum(p.numel() for p in field.parameters())),
+        "image_scale": data.image_scale,
+        "volume_units": "image intensity per µm of depth",
+        "rays_outside_box": data.rays_outside_box,
+        "holdout_stride_px": data.holdout_stride,
+        "threads": torch.get_num_threads(),
+        "checkpoint": None if checkpoint is None else str(checkpoint),
+        "resumed_from": resumed_from,
+    }
+
+
+def _diverged(reason: str, problem: Problem, rows: list[dict[str, float]], iteration: int,
+              params: TrainingParams, checkpoint: Path | None) -> TrainingDiverged:
+    kept = checkpoint if checkpoint is not None and checkpoint.exists() else None
+    volumes = np.full((problem.n_instants, *problem.eval_grid.shape), np.nan, dtype=np.float32)
+    info = {"failed": True, "reason": reason, "checkpoint": None if kept is None else str(kept)}
+    reconstruction = Reconstruction(volumes=volumes, history=_history(rows), iterations=iteration,
+                                    device=params.device, info=info)
+    return TrainingDiverged(reason, reconstruction, kept)

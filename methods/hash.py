@@ -1,0 +1,61 @@
+"""FluidNeRF with a multiresolution hash encoding (thesis §3.1, Table 4.3).
+
+Paper defaults are the optimised configuration of thesis Table 4.3: L = 12
+levels of F = 2 features, T = 2¹⁹, N_min = 64, N_max = 512, MLP 3 × 64;
+4000 iterations of 2048 rays × 64 samples (Table 3.1), Adam with exponential
+decay to 0.1 of the initial rate over the run.
+
+The learning rate is 1e-2 (instant-NGP's rate for hash tables), not Table
+3.1's 1e-4. Measured here on a 19-view, binning-4 Poiseuille problem with the
+quick profile (600 iterations, 64³ eval grid): at 1e-4 nothing is learnt
+(features start at ±1e-4 and Adam moves them by about the rate per step;
+projection SSIM 0.15, volume SSIM 0.05); at 1e-3 the projections fit
+(projection SSIM 0.95, volume SSIM 0.91) but the field stays the average of
+the two instants (centre-line displacement 0.6 µm for a true 40 µm); at 1e-2
+projection SSIM 0.99, volume SSIM 0.90 / 0.92 and displacement 32 µm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+from bench.neural.hash_encoding import HashGridLayout, check_implementation, make_hash_encoding, resolve_implementation
+from bench.neural.method import FieldParams, NeuralMethod
+
+
+@dataclass(frozen=True)
+class HashParams(FieldParams):
+    """Hash-encoded FluidNeRF; every hyperparameter of thesis Table 4.1 is settable."""
+
+    learning_rate: float = 1e-2  # instant-NGP's rate for hash tables (module docstring: why not 1e-4)
+    levels: int = 12  # L, Table 4.3
+    features: int = 2  # F, Table 4.3
+    log2_table_size: int = 19  # log2 T, Table 4.3
+    coarse_resolution: int = 64  # N_min, Table 4.3
+    fine_resolution: int = 512  # N_max, Table 4.3
+    implementation: str = "auto"  # auto, reference (PyTorch), fast (compiled CPU), tcnn (tiny-cuda-nn, CUDA)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.layout()
+        check_implementation(self.implementation, self.device)
+
+    def layout(self) -> HashGridLayout:
+        return HashGridLayout(self.levels, self.features, self.log2_table_size,
+                              self.coarse_resolution, self.fine_resolution)
+
+
+class Hash(NeuralMethod):
+    name = "hash"
+    description = "FluidNeRF neural field, multiresolution hash encoding (Müller et al. 2022; thesis Table 4.3)"
+    Params = HashParams
+    profiles = {
+        "quick": {"iterations": 600, "rays": 1024, "samples": 48, "log2_table_size": 17, "eval_every": 100},
+        "paper": {},
+    }
+
+    def encoding(self):
+        p = self.params
+        implementation = resolve_implementation(p.implementation, p.device)
+        return partial(make_hash_encoding, p.layout(), implementation, p.seed), implementation
