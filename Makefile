@@ -15,7 +15,7 @@ install: $(BIN)/python
 	$(BIN)/pip install -e ".[test,ray]"
 
 demo: install
-	$(BIN)/python -m bench run --profile quick
+	$(BIN)/python -m bench run --profile quick --report
 
 test: install
 	$(BIN)/python -m pytest -q
