@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import h5py
@@ -18,7 +19,11 @@ from bench.flows import (
     rk4_steps,
 )
 
-LEE_MOSER = Path(__file__).resolve().parents[2] / "shared" / "data" / "lee_moser_5200"
+# The shared reference data sit beside the checkout (../shared/data); FIMIC_BENCH_SHARED names another place.
+_SHARED_CANDIDATES = [Path(p) for p in (os.environ.get("FIMIC_BENCH_SHARED"),) if p] + [
+    Path(__file__).resolve().parents[2] / "shared", Path("/work/shared")]
+LEE_MOSER = next((c / "data" / "lee_moser_5200" for c in _SHARED_CANDIDATES
+                  if (c / "data" / "lee_moser_5200").is_dir()), _SHARED_CANDIDATES[0] / "data" / "lee_moser_5200")
 
 
 class SolidBodyRotation:
