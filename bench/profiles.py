@@ -95,6 +95,18 @@ def profile_fwhm(x_um: np.ndarray, values: np.ndarray, beamlet: Beamlet, *, sear
     return math.nan if peak is None else half_maximum_width(x_um, values, peak)
 
 
+def beamlet_at(problem: Problem, beamlet: Beamlet, instant: int, z_um: float) -> Beamlet:
+    """The beamlet's centre at depth ``z_um`` and ``instant``: advected by the true flow when known.
+
+    Only t₀ → t₁ is known (``problem.true_displacement_um``); other instants
+    keep the nominal centre.
+    """
+    if instant != 1 or problem.true_displacement_um is None:
+        return beamlet
+    d = problem.true_displacement_um(np.array([[beamlet.x_um, beamlet.y_um, z_um]]))[0]
+    return Beamlet(beamlet.x_um + float(d[0]), beamlet.y_um + float(d[1]), beamlet.fwhm_um)
+
+
 def central_beamlet(beamlets: tuple[Beamlet, ...]) -> Beamlet | None:
     """The beamlet nearest the optical axis (ties: smallest y, then x); None if there are none."""
     if not beamlets:
@@ -103,7 +115,8 @@ def central_beamlet(beamlets: tuple[Beamlet, ...]) -> Beamlet | None:
 
 
 def beamlet_profiles(
-    v: np.ndarray, t: np.ndarray | None, problem: Problem, *, z_um: tuple[float, ...] = PROFILE_Z_UM
+    v: np.ndarray, t: np.ndarray | None, problem: Problem, instant: int = 0, *,
+    z_um: tuple[float, ...] = PROFILE_Z_UM,
 ) -> pd.DataFrame:
     """x-profiles of a normalised reconstruction ``v`` and truth ``t`` through the central beamlet.
 
@@ -115,7 +128,8 @@ def beamlet_profiles(
         return pd.DataFrame(columns=["z_um", "x_um", "recon", "truth"])
     tables = []
     for z in z_um:
-        x, recon = line_profile_x(v, problem.eval_grid, y_um=beamlet.y_um, z_um=z)
-        true = line_profile_x(t, problem.eval_grid, y_um=beamlet.y_um, z_um=z)[1] if t is not None else np.nan
+        y_um = beamlet_at(problem, beamlet, instant, z).y_um
+        x, recon = line_profile_x(v, problem.eval_grid, y_um=y_um, z_um=z)
+        true = line_profile_x(t, problem.eval_grid, y_um=y_um, z_um=z)[1] if t is not None else np.nan
         tables.append(pd.DataFrame({"z_um": z, "x_um": x, "recon": recon, "truth": true}))
     return pd.concat(tables, ignore_index=True)

@@ -316,7 +316,7 @@ def score_instant(volume: np.ndarray, truth: np.ndarray | None, problem: Problem
         except Exception as exc:
             raise RuntimeError(f"metric {metric.name}: {type(exc).__name__}: {exc}") from exc
     v, t = pair(PROFILE_NORMALISATION)
-    profiles = beamlet_profiles(v, t if truth is not None else None, problem)
+    profiles = beamlet_profiles(v, t if truth is not None else None, problem, instant)
     return values, profiles.assign(instant=instant, normalisation=PROFILE_NORMALISATION)
 
 

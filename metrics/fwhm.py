@@ -10,7 +10,7 @@ import numpy as np
 from bench.errors import ParameterError
 from bench.normalise import NormalisationParams, NormalisedMetric
 from bench.problem import Problem
-from bench.profiles import PROFILE_Z_UM, central_beamlet, line_profile_x, profile_fwhm
+from bench.profiles import PROFILE_Z_UM, beamlet_at, central_beamlet, line_profile_x, profile_fwhm
 
 
 @dataclass(frozen=True)
@@ -34,9 +34,10 @@ def column(z_um: float, *, truth: bool = False) -> str:
 class FWHM(NormalisedMetric):
     """FWHM (µm) of the reconstructed and the true beamlet along x.
 
-    The profile runs along x at the nominal y of the beamlet nearest the axis,
-    through its actual peak found within ±``search_fwhm`` nominal FWHMs of the
-    nominal x (so an advected beamlet at a later instant is still found).
+    The profile runs along x through the beamlet nearest the axis, at its
+    centre advected by the true flow at t₁ (``bench.profiles.beamlet_at``),
+    through the actual peak found within ±``search_fwhm`` nominal FWHMs of
+    that centre.
     Values are NaN where the depth lies outside the grid, no peak is found or
     the profile never falls to half maximum.
     """
@@ -52,7 +53,8 @@ class FWHM(NormalisedMetric):
             for truth, volume in ((False, v), (True, t)):
                 width = math.nan
                 if beamlet is not None:
-                    x, profile = line_profile_x(volume, problem.eval_grid, y_um=beamlet.y_um, z_um=z)
-                    width = profile_fwhm(x, profile, beamlet, search_fwhm=self.params.search_fwhm)
+                    moved = beamlet_at(problem, beamlet, instant, z)
+                    x, profile = line_profile_x(volume, problem.eval_grid, y_um=moved.y_um, z_um=z)
+                    width = profile_fwhm(x, profile, moved, search_fwhm=self.params.search_fwhm)
                 values[column(z, truth=truth)] = width
         return values

@@ -222,6 +222,17 @@ def test_fwhm_metric_measures_blur_in_quadrature():
         assert values[f"fwhm_um_z{z}"] == pytest.approx(expected, abs=0.1 * dx)
 
 
+def test_fwhm_metric_follows_the_true_displacement_at_t1():
+    grid = EvalGrid((9, 32, 256))  # dx = 6 µm
+    shift = 250.0  # beyond the ±135 µm search window around the t0 centre
+    truth = np.stack([beamlet_volume(grid, BEAMLETS), beamlet_volume(grid, BEAMLETS, shift_x_um=shift)])
+    problem = make_problem(grid, truth, BEAMLETS)
+    problem.true_displacement_um = lambda points: np.tile([shift, 0.0, 0.0], (len(points), 1))
+    values = load_metric("fwhm")().compute(truth[1], truth[1], problem, 1)
+    assert values["fwhm_truth_um_z0"] == pytest.approx(90.0, abs=1.0)
+    assert values["fwhm_um_z700"] == pytest.approx(90.0, abs=1.0)
+
+
 def test_fwhm_metric_without_beamlets_gives_nan():
     grid = EvalGrid((9, 16, 32))
     truth = np.zeros((1, *grid.shape), np.float32)
