@@ -177,7 +177,8 @@ def study_table(study: Study, table: pd.DataFrame) -> pd.DataFrame:
         index = ["n_views", *index]
     if not index:
         return ok[["method", study.metric]]
-    return ok.pivot_table(index=index, columns="method", values=[study.metric, "wall_s"], aggfunc="mean", sort=False)
+    table = ok.pivot_table(index=index, columns="method", values=[study.metric, "wall_s"], aggfunc="mean", sort=False)
+    return table.sort_index(level=0) if index[0] == "n_views" else table
 
 
 def cli_sweep(args: argparse.Namespace) -> int:
