@@ -67,8 +67,9 @@ class TemplateMethod(Method):
         elemental images in ``problem.geometry.view_numbers`` order, already
         binned as ``problem.geometry.binning`` says; ``problem.geometry`` the
         calibrated views (``bench.projector.ShiftAddProjector`` builds the
-        shift-and-add system matrix from it); ``problem.times_s``. Never read
-        ``problem.ground_truth`` here: it is for the metrics only.
+        shift-and-add system matrix from it); ``problem.times_s``. Never use
+        ``problem.ground_truth`` to reconstruct; it may only be scored in the
+        history (volume SSIM every few iterations), as the built-in methods do.
 
         A typical body::
 
