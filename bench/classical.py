@@ -28,17 +28,14 @@ from typing import Any, Callable, ClassVar
 import numpy as np
 import pandas as pd
 from scipy.ndimage import affine_transform
-from skimage.metrics import normalized_root_mse, structural_similarity
 
 from bench.errors import DatasetError, ParameterError
 from bench.geometry import FIMicGeometry
 from bench.plugins import Method
 from bench.problem import DEFAULT_BOUNDS_UM, EvalGrid, Problem, Reconstruction
 from bench.projector import ShiftAddProjector
+from bench.quality import history_scores
 
-# SSIM of Wang et al. (DESIGN.md §6): Gaussian window σ = 1.5 voxels, truncated at 3.5 σ.
-_SSIM_SIGMA = 1.5
-_SSIM_MIN_SIDE = 2 * int(3.5 * _SSIM_SIGMA + 0.5) + 1
 
 
 @dataclass(frozen=True)
@@ -99,25 +96,6 @@ def resample(volume: np.ndarray, source: EvalGrid, target: EvalGrid) -> np.ndarr
         np.asarray(volume, dtype=np.float32), np.array(scale), offset=offset, output_shape=target.shape,
         order=1, mode="grid-constant", cval=0.0, prefilter=False,
     )
-
-
-def _min_max(volume: np.ndarray) -> np.ndarray:
-    """``volume`` scaled to [0, 1] (a constant volume becomes 0), float64."""
-    v = np.asarray(volume, dtype=np.float64)
-    lo, hi = v.min(), v.max()
-    return (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v)
-
-
-def volume_scores(volume: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """SSIM (3D, Gaussian σ = 1.5) and NRMSE (RMSE / range) after min-max normalising both."""
-    v, t = _min_max(volume), _min_max(truth)
-    ssim = float("nan")
-    if min(t.shape) >= _SSIM_MIN_SIDE:
-        ssim = float(structural_similarity(
-            t, v, data_range=1.0, gaussian_weights=True, sigma=_SSIM_SIGMA, use_sample_covariance=False
-        ))
-    nrmse = float(normalized_root_mse(t, v, normalization="min-max")) if t.max() > t.min() else float("nan")
-    return {"ssim": ssim, "nrmse": nrmse}
 
 
 def projection_residual(projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray) -> float:
@@ -183,7 +161,7 @@ class ClassicalMethod(Method):
                        "residual": projection_residual(projector, volume, images),
                        "ssim": float("nan"), "nrmse": float("nan")}
                 if truth is not None and (iteration % p.eval_every == 0 or last):
-                    row.update(volume_scores(resample(volume, projector.grid, problem.eval_grid), truth))
+                    row.update(history_scores(resample(volume, projector.grid, problem.eval_grid), truth))
                 rows.append(row)
 
             tic = time.perf_counter()

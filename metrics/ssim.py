@@ -5,15 +5,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from skimage.metrics import structural_similarity
 
 from bench.errors import ParameterError
 from bench.normalise import NormalisationParams, NormalisedMetric
+from bench.quality import SSIM_SIGMA, volume_ssim
 
 
 @dataclass(frozen=True)
 class SSIMParams(NormalisationParams):
-    sigma: float = 1.5
+    sigma: float = SSIM_SIGMA
     """Standard deviation of the Gaussian window, voxels (Wang et al. 2004)."""
 
     def __post_init__(self) -> None:
@@ -37,7 +37,4 @@ class SSIM(NormalisedMetric):
     Params = SSIMParams
 
     def compare(self, v: np.ndarray, t: np.ndarray, problem, instant: int) -> dict[str, float]:
-        value = structural_similarity(
-            t, v, data_range=1.0, gaussian_weights=True, sigma=self.params.sigma, use_sample_covariance=False
-        )
-        return {"ssim": float(value)}
+        return {"ssim": volume_ssim(v, t, sigma=self.params.sigma)}

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.classical import ClassicalParams, resample, uniform_level, volume_scores
+from bench.classical import ClassicalParams, resample, uniform_level
+from bench.quality import history_scores
 from bench.errors import DatasetError, ParameterError
 from bench.geometry import FIMicGeometry
 from bench.problem import EvalGrid, Problem
@@ -205,7 +206,7 @@ def test_resample_is_exact_for_a_linear_field():
 def test_volume_scores_are_invariant_to_gain_and_offset():
     rng = np.random.default_rng(4)
     truth = rng.random((12, 14, 16))
-    assert volume_scores(truth, truth) == pytest.approx({"ssim": 1.0, "nrmse": 0.0})
+    assert history_scores(truth, truth) == pytest.approx({"ssim": 1.0, "nrmse": 0.0})
     noisy = truth + 0.1 * rng.random(truth.shape)
-    assert volume_scores(3 * noisy + 1, truth) == pytest.approx(volume_scores(noisy, truth))
-    assert volume_scores(noisy, truth)["ssim"] < 1
+    assert history_scores(3 * noisy + 1, truth) == pytest.approx(history_scores(noisy, truth))
+    assert history_scores(noisy, truth)["ssim"] < 1

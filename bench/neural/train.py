@@ -54,6 +54,7 @@ from bench.neural.field import NeuralField
 from bench.neural.rays import RayTable
 from bench.neural.render import render
 from bench.problem import EvalGrid, Problem, Reconstruction
+from bench.quality import history_scores
 
 HOLDOUT_MAX_SIDE = 32  # held-out sub-image side per EI, px
 METRIC_GRID_MAX_SIDE = 64  # side of the subsampled eval grid used for in-training volume metrics
@@ -212,20 +213,6 @@ def render_pixels(
 
 
 # ------------------------------------------------------------------ metrics
-def _ssim(a: np.ndarray, b: np.ndarray, data_range: float) -> float:
-    """Wang et al. SSIM (Gaussian window σ = 1.5); NaN when the image is smaller than the window."""
-    if min(a.shape) < 11:
-        return float("nan")
-    return float(structural_similarity(
-        a, b, data_range=data_range, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
-    ))
-
-
-def _minmax(volume: np.ndarray) -> np.ndarray:
-    lo, hi = float(volume.min()), float(volume.max())
-    return (volume - lo) / (hi - lo) if hi > lo else np.zeros_like(volume)
-
-
 @torch.no_grad()
 def holdout_metrics(field: nn.Module, data: TrainingData, samples: int) -> list[dict[str, float]]:
     """Projection SSIM (mean over views) and NRMSE on the held-out sub-images, one dict per instant."""
@@ -247,12 +234,6 @@ def holdout_metrics(field: nn.Module, data: TrainingData, samples: int) -> list[
         nrmse = float(np.sqrt(np.mean((predicted - target) ** 2)) / span)
         out.append({"proj_ssim": ssim, "proj_nrmse": nrmse})
     return out
-
-
-def volume_metrics(volume: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """SSIM and NRMSE of a volume against the truth after min-max normalisation of both."""
-    a, b = _minmax(volume.astype(np.float64)), _minmax(truth.astype(np.float64))
-    return {"ssim": _ssim(a, b, 1.0), "nrmse": float(np.sqrt(np.mean((a - b) ** 2)))}
 
 
 @torch.no_grad()
@@ -405,7 +386,7 @@ def train_field(
             row.update(values)
             if truth_small is not None:
                 small = evaluate_grid(field, problem.eval_grid, float(data.times[instant]), device, stride)
-                row.update(volume_metrics(small, truth_small[instant]))
+                row.update(history_scores(small, truth_small[instant]))
         field.train()
         eval_s += time.perf_counter() - start
 
