@@ -2,16 +2,18 @@
 
 A classical method reconstructs every instant independently on the grid of a
 :class:`bench.projector.ShiftAddProjector` (lateral pitch = object-space pixel
-size), records a tidy history while it iterates, and resamples the result
-trilinearly onto the problem's eval grid (DESIGN.md §4). A method only says
-how it starts (:meth:`ClassicalMethod.start`) and how one iteration, a sweep
-over all views, updates the volume (:meth:`ClassicalMethod.iterate`).
+size), the instants in lockstep (iteration k of every instant before
+iteration k + 1), so each iterate is a whole stack the engine can score,
+velocity included. The result is resampled trilinearly onto the problem's eval
+grid (DESIGN.md §4). A method only says how it starts
+(:meth:`ClassicalMethod.start`) and how one iteration, a sweep over all views,
+updates the volume (:meth:`ClassicalMethod.iterate`).
 
-History columns: ``instant``, ``iteration`` (0 = the start volume),
-``wall_s`` (solver time since the start of the instant; the monitoring below
-is not counted), ``residual`` = ‖b − A·x‖ / ‖b‖ over all views, and, with
-ground truth, ``ssim`` / ``nrmse`` of the resampled volume every
-``eval_every`` iterations (NaN in between).
+History columns (the method's own diagnostics): ``instant``, ``iteration``
+(0 = the start volume), ``wall_s`` (solver time of all instants so far),
+``residual`` = ‖b − A·x‖ / ‖b‖ over all views. Every ``eval_every``
+iterations and at the last one, the resampled stack goes to the engine's
+monitor, which scores it.
 
 The projector sums voxels without a Δz factor, so a reconstructed voxel
 holds intensity per slice: the scale of the volume depends on ``nz`` (metrics
@@ -31,10 +33,9 @@ from scipy.ndimage import affine_transform
 
 from bench.errors import DatasetError, ParameterError
 from bench.geometry import FIMicGeometry
-from bench.plugins import Method
+from bench.plugins import Method, MonitorCallback
 from bench.problem import DEFAULT_BOUNDS_UM, EvalGrid, Problem, Reconstruction
 from bench.projector import ShiftAddProjector
-from bench.quality import history_scores
 
 
 
@@ -51,11 +52,11 @@ class ClassicalParams:
     relaxation: float = 1.0
     """Step factor (MART μ, SART λ, RLD exponent), dimensionless, in (0, bound)."""
     time_budget_s: float | None = None
-    """Stop an instant once its solver time exceeds this, s (None: no budget)."""
+    """Stop once the solver time of all instants together exceeds this, s (None: no budget)."""
     nz: int | None = None
     """Reconstruction slices along z (None: isotropic voxels, z pitch ≈ lateral pitch)."""
     eval_every: int = 1
-    """Score the volume against the ground truth (SSIM, NRMSE) every this many iterations."""
+    """Hand the volumes to the engine's monitor for scoring every this many iterations."""
 
     # Upper bound of ``relaxation`` and whether it is allowed itself.
     relaxation_bound: ClassVar[tuple[float, bool]] = (2.0, False)
@@ -139,8 +140,9 @@ class ClassicalMethod(Method):
         """One sweep over all views; may update ``volume`` in place; returns it."""
         raise NotImplementedError
 
-    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None) -> Reconstruction:
-        """Reconstruct every instant of ``problem.images`` independently (see module docstring)."""
+    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
+                    monitor: MonitorCallback | None = None) -> Reconstruction:
+        """Reconstruct every instant of ``problem.images`` independently, in lockstep (module docstring)."""
         p = self.params
         projector = self.projector(problem)
         if problem.images.shape[1:] != projector.image_shape:
@@ -148,55 +150,48 @@ class ClassicalMethod(Method):
                 f"images are {problem.images.shape[1:]} (views, h, w) but the geometry gives "
                 f"{projector.image_shape}: bin the EIs as geometry.binning = {problem.geometry.binning} says"
             )
-        volumes = np.empty((problem.n_instants, *problem.eval_grid.shape), dtype=np.float32)
+        images = [np.ascontiguousarray(problem.images[i], dtype=np.float32) for i in range(problem.n_instants)]
         rows: list[dict[str, float]] = []
-        done_per_instant, budget_hit = [], []
-        total = problem.n_instants * p.iterations
-        for instant in range(problem.n_instants):
-            images = np.ascontiguousarray(problem.images[instant], dtype=np.float32)
-            truth = problem.ground_truth[instant] if problem.ground_truth is not None else None
 
-            def record(iteration: int, volume: np.ndarray, wall_s: float, last: bool) -> None:
-                row = {"instant": instant, "iteration": iteration, "wall_s": wall_s,
-                       "residual": projection_residual(projector, volume, images),
-                       "ssim": float("nan"), "nrmse": float("nan")}
-                if truth is not None and (iteration % p.eval_every == 0 or last):
-                    row.update(history_scores(resample(volume, projector.grid, problem.eval_grid), truth))
-                rows.append(row)
+        def on_eval_grid(volumes: list[np.ndarray]) -> np.ndarray:
+            return np.stack([resample(v, projector.grid, problem.eval_grid) for v in volumes])
 
+        def record(iteration: int, volumes: list[np.ndarray], wall_s: float, last: bool) -> None:
+            for instant, volume in enumerate(volumes):
+                rows.append({"instant": instant, "iteration": iteration, "wall_s": wall_s,
+                             "residual": projection_residual(projector, volume, images[instant])})
+            if monitor is not None and (iteration % p.eval_every == 0 or last):
+                monitor(iteration, lambda: on_eval_grid(volumes))
+
+        tic = time.perf_counter()
+        started = [self.start(projector, b) for b in images]
+        volumes, states = [v for v, _ in started], [s for _, s in started]
+        wall_s = time.perf_counter() - tic
+        record(0, volumes, wall_s, last=False)
+        iteration = 0
+        while iteration < p.iterations:
             tic = time.perf_counter()
-            volume, state = self.start(projector, images)
-            wall_s = time.perf_counter() - tic
-            record(0, volume, wall_s, last=False)
-            iteration = 0
-            while iteration < p.iterations:
-                tic = time.perf_counter()
-                volume = self.iterate(projector, volume, images, state)
-                wall_s += time.perf_counter() - tic
-                iteration += 1
-                out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s
-                last = iteration == p.iterations or out_of_time
-                record(iteration, volume, wall_s, last)
-                if progress is not None:
-                    progress(instant * p.iterations + iteration, total)
-                if last:
-                    break
-            done_per_instant.append(iteration)
-            budget_hit.append(iteration < p.iterations)
-            if progress is not None and iteration < p.iterations:
-                progress((instant + 1) * p.iterations, total)
-            volumes[instant] = resample(volume, projector.grid, problem.eval_grid)
-        history = pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual", "ssim", "nrmse"])
+            volumes = [self.iterate(projector, v, b, s) for v, b, s in zip(volumes, images, states)]
+            wall_s += time.perf_counter() - tic
+            iteration += 1
+            out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s
+            last = iteration == p.iterations or out_of_time
+            record(iteration, volumes, wall_s, last)
+            if progress is not None:
+                progress(iteration, p.iterations)
+            if last:
+                break
+        if progress is not None and iteration < p.iterations:
+            progress(p.iterations, p.iterations)
         return Reconstruction(
-            volumes=volumes,
-            history=history,
-            iterations=min(done_per_instant),
+            volumes=on_eval_grid(volumes),
+            history=pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual"]),
+            iterations=iteration,
             device="cpu",
             info={
                 "recon_shape": list(projector.shape),
                 "recon_spacing_um": list(projector.grid.spacing_um),
                 "psf_sigma_px": projector.psf_sigma_px,
-                "iterations_per_instant": done_per_instant,
-                "stopped_by_time_budget": budget_hit,
+                "stopped_by_time_budget": iteration < p.iterations,
             },
         )

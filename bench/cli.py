@@ -46,16 +46,24 @@ def _list(args: argparse.Namespace) -> int:
     return registry.cli_list()
 
 
+def _then_report(code: int, run_dir: Path, args: argparse.Namespace) -> int:
+    if args.report:
+        from bench import report
+
+        report.cli_report(str(run_dir), results_root=Path(args.out), out=None, progress=not args.quiet)
+    return code
+
+
 def _run(args: argparse.Namespace) -> int:
     from bench import runner
 
-    return runner.cli_run(args)
+    return _then_report(*runner.cli_run(args), args)
 
 
 def _sweep(args: argparse.Namespace) -> int:
     from bench import sweep
 
-    return sweep.cli_sweep(args)
+    return _then_report(*sweep.cli_sweep(args), args)
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -92,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_list)
 
     p = sub.add_parser("run", help="run methods on datasets and store metrics")
-    p.add_argument("--methods", default=None, help="comma-separated method names (default: all)")
+    p.add_argument("--methods", default=None,
+                   help="comma-separated method names (default: all, the baselines backprojection, zsmear and "
+                        "constant included)")
     p.add_argument("--datasets", default="poiseuille,turbulent", help="comma-separated dataset names")
     p.add_argument("--profile", choices=("quick", "paper"), default="quick")
     p.add_argument("--set", action="append", metavar="PLUGIN.KEY=VALUE",
@@ -102,6 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", default=None, help="view subset, e.g. '9,10,11' or '1-6,9' (default: all 19)")
     p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--workers", type=int, default=1, help="parallel jobs in a local process pool (default 1)")
     p.add_argument("--report", action="store_true", help="write the HTML report of the run at the end")
     p.set_defaults(func=_run)
 

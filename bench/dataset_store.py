@@ -41,6 +41,7 @@ from bench.flows import advect
 from bench.params import make_params, params_dict, parse_assignments
 from bench.problem import Beamlet, EvalGrid, Problem
 from bench.synthesis import SyntheticCase, convergence_table, ground_truth, plot_convergence, render_instant
+from bench.truth import Truth
 
 # Bump when rendering, flows, ground truth or the file layout change: old entries are rebuilt.
 SYNTHESIS_VERSION = 1
@@ -283,8 +284,13 @@ def _read_volume(file: Path, shape: tuple[int, int, int]) -> np.ndarray:
     return volume.astype(np.float32, copy=False)
 
 
+# Keys of meta.json a method may read: the imaging, not the flow or the beamlets.
+IMAGING_META = ("dataset", "description", "times_s", "views", "sensor_shape", "ei_size_px", "eval_grid",
+                "intensity_scale", "intensity_unit", "blur_sigma_px", "synthesis_version", "code_version")
+
+
 def load_problem(path: Path, *, views: tuple[int, ...] | None = None, binning: int = 1) -> Problem:
-    """The entry at ``path`` as a :class:`Problem`: the selected views, binned, in µm (line integrals)."""
+    """The entry at ``path`` as a :class:`Problem`: the selected views, binned, in µm (line integrals); no truth."""
     path = Path(path)
     meta = _read_meta(path)
     geometry = FIMicGeometry.from_csv(path / "calibration.csv")
@@ -294,26 +300,44 @@ def load_problem(path: Path, *, views: tuple[int, ...] | None = None, binning: i
                            f"{meta.get('views')}; rebuild the dataset")
     chosen = geometry.subset(views)
     index = [stored.index(n) for n in chosen.view_numbers]
-    binned = chosen.binned(binning)
-    grid = EvalGrid(tuple(meta["eval_grid"]["shape"]), tuple(tuple(b) for b in meta["eval_grid"]["bounds_um"]))
     scale = float(meta["intensity_scale"])
     shape = (len(stored), geometry.ei_size_px, geometry.ei_size_px)
-    images, truth = [], []
+    images = []
     for i in range(len(meta["times_s"])):
         stack = _read_stack(path / f"views_t{i}.tif", shape)[index].astype(np.float32) / np.float32(scale)
         images.append(FIMicGeometry.bin_image(stack, binning))
-        truth.append(_read_volume(path / f"gt_t{i}.mat", grid.shape))
     return Problem(
         dataset=meta["dataset"],
-        geometry=binned,
+        geometry=chosen.binned(binning),
         images=np.stack(images),
         times_s=np.asarray(meta["times_s"], dtype=np.float64),
-        eval_grid=grid,
-        ground_truth=np.stack(truth),
-        beamlets=tuple(Beamlet(**b) for b in meta["beamlets"]),
-        meta=meta,
-        true_displacement_um=_true_displacement(meta),
+        eval_grid=_eval_grid(meta),
+        meta={k: meta[k] for k in IMAGING_META if k in meta},
     )
+
+
+def _eval_grid(meta: dict[str, Any]) -> EvalGrid:
+    return EvalGrid(tuple(meta["eval_grid"]["shape"]), tuple(tuple(b) for b in meta["eval_grid"]["bounds_um"]))
+
+
+def load_truth(path: Path) -> Truth:
+    """The ground truth of the entry at ``path``: volumes, beamlets and the flow's displacement (engine only)."""
+    path = Path(path)
+    meta = _read_meta(path)
+    grid = _eval_grid(meta)
+    volumes = np.stack([_read_volume(path / f"gt_t{i}.mat", grid.shape) for i in range(len(meta["times_s"]))])
+    z_range = meta.get("beamlet_z_range_um")
+    return Truth(
+        volumes=volumes,
+        beamlets=tuple(Beamlet(**b) for b in meta["beamlets"]),
+        displacement_um=_true_displacement(meta),
+        z_range_um=tuple(z_range) if z_range is not None else None,
+    )
+
+
+def load_case(path: Path, *, views: tuple[int, ...] | None = None, binning: int = 1) -> tuple[Problem, Truth]:
+    """:func:`load_problem` and :func:`load_truth` of one entry."""
+    return load_problem(path, views=views, binning=binning), load_truth(path)
 
 
 def _true_displacement(meta: dict[str, Any]) -> Callable[[np.ndarray], np.ndarray] | None:

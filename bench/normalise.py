@@ -118,15 +118,15 @@ class NormalisedMetric(Metric):
 
     Subclasses declare a ``Params`` dataclass extending
     :class:`NormalisationParams` and implement :meth:`compare` on the
-    normalised pair.
+    normalised pair (computed once per scoring and shared between metrics).
     """
 
     Params = NormalisationParams
 
-    def compute(self, volume: np.ndarray, truth: np.ndarray, problem: Any, instant: int) -> dict[str, float]:
-        v, t = normalise_pair(volume, truth, self.params.normalisation)
-        return self.compare(v, t, problem, instant)
+    def compute(self, volume: np.ndarray, scoring: Any, instant: int) -> dict[str, float]:
+        v, t = scoring.normalised(instant, self.params.normalisation)
+        return self.compare(v, t, scoring, instant)
 
-    def compare(self, v: np.ndarray, t: np.ndarray, problem: Any, instant: int) -> dict[str, float]:
+    def compare(self, v: np.ndarray, t: np.ndarray, scoring: Any, instant: int) -> dict[str, float]:
         """Metric values of the normalised reconstruction ``v`` against the normalised truth ``t``."""
         raise NotImplementedError

@@ -12,12 +12,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Mapping
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Mapping
 
 import numpy as np
 
+from bench.columns import Column
 from bench.params import make_params
 from bench.problem import Problem, Reconstruction
+
+if TYPE_CHECKING:
+    from bench.evaluation import Scoring, Volumes
+
+MonitorCallback = Callable[[int, "Volumes"], None]
+"""``monitor(iteration, volumes)``: how a method reports an iterate (volumes on the eval grid, or a
+function returning them) for the engine to score; see :class:`bench.evaluation.Monitor`."""
 
 PROFILES = ("quick", "paper")
 
@@ -43,12 +51,21 @@ class Plugin:
 
 
 class Method(Plugin):
-    """A reconstruction method: ``reconstruct(problem)`` → volumes on the eval grid."""
+    """A reconstruction method: ``reconstruct(problem)`` → volumes on the eval grid.
+
+    The problem holds no ground truth. A method calls ``progress(done, total)``
+    as it runs and ``monitor(iteration, volumes)`` at its evaluation cadence
+    (at least for its final iterate); the engine scores what it is handed.
+    ``baseline = True`` marks a trivial reference method (the floor in reports).
+    """
+
+    baseline: ClassVar[bool] = False
 
     def __init__(self, params: Any | None = None) -> None:
         self.params = params if params is not None else self.make_params()
 
-    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None) -> Reconstruction:
+    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
+                    monitor: MonitorCallback | None = None) -> Reconstruction:
         raise NotImplementedError
 
 
@@ -61,25 +78,30 @@ class Dataset(Plugin):
 
 
 class Metric(Plugin):
-    """A figure of merit comparing a reconstructed volume with the ground truth.
+    """A figure of merit of reconstructed volumes against the truth, computed by the engine.
 
     ``scope = "instant"`` metrics implement :meth:`compute` (one instant);
     ``scope = "pair"`` metrics implement :meth:`compute_pair` on the first two
-    instants (e.g. velocity), run once per job.
+    instants (e.g. velocity). Every value returned must be declared by
+    :meth:`columns` (default: the class's ``outputs``); ``scoring`` gives the
+    problem, the :class:`bench.truth.Truth` and shared normalised volumes.
     """
 
     needs_ground_truth: ClassVar[bool] = True
     scope: ClassVar[str] = "instant"
+    outputs: ClassVar[tuple[Column, ...]] = ()
 
     def __init__(self, params: Any | None = None) -> None:
         self.params = params if params is not None else self.make_params()
 
-    def compute(
-        self, volume: np.ndarray, truth: np.ndarray, problem: Problem, instant: int
-    ) -> dict[str, float]:
-        """Metric values for one instant; keys become result columns."""
+    def columns(self) -> tuple[Column, ...]:
+        """The columns this metric writes, with its parameters applied."""
+        return self.outputs
+
+    def compute(self, volume: np.ndarray, scoring: "Scoring", instant: int) -> dict[str, float]:
+        """Values of one instant's ``volume`` (nz, ny, nx); keys are declared column names."""
         raise NotImplementedError
 
-    def compute_pair(self, volumes: np.ndarray, problem: Problem) -> tuple[dict[str, float], Any]:
-        """Values for the job (keys become result columns) and a table stored as an artifact."""
+    def compute_pair(self, volumes: np.ndarray, scoring: "Scoring") -> tuple[dict[str, float], Any]:
+        """Values for the pair of instants (declared column names) and a table stored as an artifact."""
         raise NotImplementedError

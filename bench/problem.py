@@ -7,7 +7,7 @@ coordinates are in µm with the origin at the centre of the measurement box.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -59,11 +59,13 @@ class Beamlet:
 
 @dataclass
 class Problem:
-    """Everything a method needs to reconstruct one dataset.
+    """Everything a method needs to reconstruct one dataset, and nothing of its truth.
 
     ``images`` is (n_instants, n_views, h, w) float32, one elemental image per
     view in ``geometry.view_numbers`` order, binned as ``geometry.binning``
-    says. ``ground_truth`` is (n_instants, nz, ny, nx) on ``eval_grid`` or None.
+    says. ``meta`` holds the recording's imaging metadata only (no flow, no
+    beamlet positions); the ground truth stays with the engine
+    (:class:`bench.truth.Truth`).
     """
 
     dataset: str
@@ -71,11 +73,7 @@ class Problem:
     images: np.ndarray
     times_s: np.ndarray
     eval_grid: EvalGrid
-    ground_truth: np.ndarray | None = None
-    beamlets: tuple[Beamlet, ...] = ()
     meta: dict[str, Any] = field(default_factory=dict)
-    true_displacement_um: Callable[[np.ndarray], np.ndarray] | None = None
-    """Displacement (N, 3) µm from the first to the second instant of points (N, 3) µm at t₀, when known."""
 
     def __post_init__(self) -> None:
         n_views = len(self.geometry.view_numbers)
@@ -85,11 +83,6 @@ class Problem:
             )
         if len(self.times_s) != self.images.shape[0]:
             raise DatasetError(f"{len(self.times_s)} instants in times_s but {self.images.shape[0]} in images")
-        if self.ground_truth is not None and self.ground_truth.shape != (len(self.times_s), *self.eval_grid.shape):
-            raise DatasetError(
-                f"ground truth has shape {self.ground_truth.shape}; expected "
-                f"({len(self.times_s)}, {self.eval_grid.shape}) on the eval grid"
-            )
 
     @property
     def n_instants(self) -> int:
@@ -105,9 +98,9 @@ class Problem:
 class Reconstruction:
     """What a method returns: one volume per instant on the problem's eval grid.
 
-    ``history`` is a tidy table with at least the columns ``iteration``,
-    ``wall_s`` and ``instant``; methods add ``loss`` / ``residual`` and, when
-    ground truth exists, ``ssim`` / ``nrmse`` every few iterations.
+    ``history`` holds the method's own diagnostics, a tidy table with at least
+    the columns ``iteration``, ``wall_s`` and ``instant`` plus e.g. ``loss`` /
+    ``residual``; the engine joins the scores of the reported iterates to it.
     """
 
     volumes: np.ndarray

@@ -17,7 +17,8 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage
 
-from bench.problem import Beamlet, EvalGrid, Problem
+from bench.problem import Beamlet, EvalGrid
+from bench.truth import Truth
 
 # Thesis Fig. 4.9: FWHM at three depth planes.
 PROFILE_Z_UM = (-700.0, 0.0, 700.0)
@@ -25,7 +26,7 @@ PROFILE_Z_UM = (-700.0, 0.0, 700.0)
 PROFILE_NORMALISATION = "percentile"
 
 
-def _index(grid: EvalGrid, axis: str, coordinate_um: float) -> float:
+def _index(grid: EvalGrid, axis: str, coordinate_um):
     """Fractional voxel index of ``coordinate_um`` along ``axis`` (voxel centres at integers)."""
     i = "xyz".index(axis)
     lo, hi = grid.bounds_um[i]
@@ -47,6 +48,18 @@ def line_profile_x(volume: np.ndarray, grid: EvalGrid, *, y_um: float, z_um: flo
     coords = np.stack([np.full(nx, iz), np.full(nx, iy), np.arange(nx, dtype=float)])
     values = ndimage.map_coordinates(volume, coords, output=np.float64, order=1, mode="nearest")
     return x_um, values
+
+
+def line_profile_z(volume: np.ndarray, grid: EvalGrid, centre_um) -> tuple[np.ndarray, np.ndarray]:
+    """Intensity along z through the line ``centre_um(z_um (n,)) -> (x_um (n,), y_um (n,))``, bilinear in x, y.
+
+    Returns the slice-centre z coordinates (µm) and the values (0 outside the box laterally).
+    """
+    z_um = grid.axis_um("z")
+    x_um, y_um = centre_um(z_um)
+    coords = np.stack([np.arange(len(z_um), dtype=float), _index(grid, "y", np.asarray(y_um)),
+                       _index(grid, "x", np.asarray(x_um))])
+    return z_um, ndimage.map_coordinates(volume, coords, output=np.float64, order=1, mode="constant", cval=0.0)
 
 
 def peak_height(values: np.ndarray, peak: int) -> float:
@@ -95,15 +108,15 @@ def profile_fwhm(x_um: np.ndarray, values: np.ndarray, beamlet: Beamlet, *, sear
     return math.nan if peak is None else half_maximum_width(x_um, values, peak)
 
 
-def beamlet_at(problem: Problem, beamlet: Beamlet, instant: int, z_um: float) -> Beamlet:
+def beamlet_at(truth: Truth, beamlet: Beamlet, instant: int, z_um: float) -> Beamlet:
     """The beamlet's centre at depth ``z_um`` and ``instant``: advected by the true flow when known.
 
-    Only t₀ → t₁ is known (``problem.true_displacement_um``); other instants
-    keep the nominal centre.
+    Only t₀ → t₁ is known (``truth.displacement_um``); other instants keep
+    the nominal centre.
     """
-    if instant != 1 or problem.true_displacement_um is None:
+    if instant != 1 or truth.displacement_um is None:
         return beamlet
-    d = problem.true_displacement_um(np.array([[beamlet.x_um, beamlet.y_um, z_um]]))[0]
+    d = truth.displacement_um(np.array([[beamlet.x_um, beamlet.y_um, z_um]]))[0]
     return Beamlet(beamlet.x_um + float(d[0]), beamlet.y_um + float(d[1]), beamlet.fwhm_um)
 
 
@@ -115,7 +128,7 @@ def central_beamlet(beamlets: tuple[Beamlet, ...]) -> Beamlet | None:
 
 
 def beamlet_profiles(
-    v: np.ndarray, t: np.ndarray | None, problem: Problem, instant: int = 0, *,
+    v: np.ndarray, t: np.ndarray | None, truth: Truth, grid: EvalGrid, instant: int = 0, *,
     z_um: tuple[float, ...] = PROFILE_Z_UM,
 ) -> pd.DataFrame:
     """x-profiles of a normalised reconstruction ``v`` and truth ``t`` through the central beamlet.
@@ -123,13 +136,13 @@ def beamlet_profiles(
     Returns a tidy table with columns ``z_um``, ``x_um``, ``recon`` and
     ``truth`` (NaN without ground truth); empty when the problem has no beamlets.
     """
-    beamlet = central_beamlet(problem.beamlets)
+    beamlet = central_beamlet(truth.beamlets)
     if beamlet is None:
         return pd.DataFrame(columns=["z_um", "x_um", "recon", "truth"])
     tables = []
     for z in z_um:
-        y_um = beamlet_at(problem, beamlet, instant, z).y_um
-        x, recon = line_profile_x(v, problem.eval_grid, y_um=y_um, z_um=z)
-        true = line_profile_x(t, problem.eval_grid, y_um=y_um, z_um=z)[1] if t is not None else np.nan
+        y_um = beamlet_at(truth, beamlet, instant, z).y_um
+        x, recon = line_profile_x(v, grid, y_um=y_um, z_um=z)
+        true = line_profile_x(t, grid, y_um=y_um, z_um=z)[1] if t is not None else np.nan
         tables.append(pd.DataFrame({"z_um": z, "x_um": x, "recon": recon, "truth": true}))
     return pd.concat(tables, ignore_index=True)

@@ -1,9 +1,8 @@
-"""The volume quality definitions shared by the metrics and the methods' histories (DESIGN.md §6).
+"""The volume quality definitions every metric uses (DESIGN.md §6), on normalised volumes.
 
-One SSIM (Wang et al. 2004: 3D Gaussian window σ = 1.5 voxels, data range 1)
-and one NRMSE (RMSE / truth range) on volumes normalised by
-:func:`bench.normalise.normalise_pair`, so a convergence curve in a method's
-history reads the same figure as the final metric row.
+One SSIM (Wang et al. 2004: 3D Gaussian window σ = 1.5 voxels, data range 1),
+one MSE and one NRMSE (RMSE / truth range), each optionally restricted to a
+mask of voxels (the beamlet mask of :meth:`bench.truth.Truth.beamlet_mask`).
 """
 
 from __future__ import annotations
@@ -13,8 +12,6 @@ import math
 import numpy as np
 from skimage.metrics import structural_similarity
 
-from bench.normalise import normalise_pair
-
 SSIM_SIGMA = 1.5
 
 
@@ -23,17 +20,25 @@ def ssim_min_side(sigma: float = SSIM_SIGMA) -> int:
     return 2 * int(3.5 * sigma + 0.5) + 1
 
 
-def volume_ssim(v: np.ndarray, t: np.ndarray, *, sigma: float = SSIM_SIGMA) -> float:
-    """SSIM of normalised volumes ``v`` against ``t`` (data range 1); NaN when smaller than a window."""
-    if min(t.shape) < ssim_min_side(sigma):
+def volume_ssim(v: np.ndarray, t: np.ndarray, *, sigma: float = SSIM_SIGMA, mask: np.ndarray | None = None) -> float:
+    """SSIM of normalised volumes ``v`` against ``t`` (data range 1), the mean of the SSIM map over
+    ``mask`` when given; NaN when the volume is smaller than a window or the mask is empty."""
+    if min(t.shape) < ssim_min_side(sigma) or (mask is not None and not mask.any()):
         return math.nan
-    return float(structural_similarity(t, v, data_range=1.0, gaussian_weights=True, sigma=sigma,
-                                       use_sample_covariance=False))
+    mean, full = structural_similarity(t, v, data_range=1.0, gaussian_weights=True, sigma=sigma,
+                                       use_sample_covariance=False, full=True)
+    return float(mean) if mask is None else float(full[mask].mean())
 
 
-def history_scores(volume: np.ndarray, truth: np.ndarray, normalisation: str = "percentile") -> dict[str, float]:
-    """SSIM and NRMSE of a volume during reconstruction, normalised as the metrics are by default."""
-    v, t = normalise_pair(volume, truth, normalisation)
+def mse(v: np.ndarray, t: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean squared error of ``v`` against ``t`` (over ``mask`` when given; NaN for an empty mask)."""
+    diff = v.astype(np.float64) - t
+    if mask is not None:
+        diff = diff[mask]
+    return float(np.mean(np.square(diff))) if diff.size else math.nan
+
+
+def nrmse(v: np.ndarray, t: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """RMSE (over ``mask`` when given) divided by the whole truth's range max − min; NaN for a constant truth."""
     span = float(t.max() - t.min())
-    nrmse = float(np.sqrt(np.mean((v.astype(np.float64) - t) ** 2)) / span) if span > 0 else math.nan
-    return {"ssim": volume_ssim(v, t), "nrmse": nrmse}
+    return math.sqrt(mse(v, t, mask)) / span if span > 0 else math.nan

@@ -4,8 +4,9 @@ Layout::
 
     run.json                    schema version and the run's inputs
     parts/<job-key>.parquet     the rows of one finished (method, dataset) job
-    artifacts/<job-key>/        volumes.npz (≤ 64³ float16 recon and truth),
-                                history.parquet, profiles.parquet, velocity.parquet, error.txt
+    artifacts/<job-key>/        volumes.npz (≤ 64³ float16 recon and truth), columns.json
+                                (declared columns), history.parquet (scored iterates),
+                                profiles.parquet, velocity.parquet, error.txt
     results.parquet             every part concatenated: one row per
                                 (method, params, dataset, instant)
 
@@ -21,18 +22,20 @@ import json
 import os
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 from skimage.transform import resize
 
+from bench.columns import Column, from_dicts
 from bench.errors import BenchError
 from bench.problem import EvalGrid
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: engine-scored histories, declared columns (columns.json)
 MANIFEST = "run.json"
 RESULTS_FILE = "results.parquet"
+COLUMNS_FILE = "columns.json"
 ARTIFACT_SIZE = 64  # voxels: artifact volumes are at most 64³
 
 
@@ -139,6 +142,7 @@ class ResultStore:
         grid: EvalGrid,
         times_s: np.ndarray,
         tables: Mapping[str, pd.DataFrame | None] | None = None,
+        columns: Sequence[Mapping[str, Any]] = (),
         error: str | None = None,
     ) -> Path:
         """Write a job's small artifacts; call before :meth:`write_job`.
@@ -148,7 +152,8 @@ class ResultStore:
         ``truth_scale`` restoring the intensities, ``bounds_um`` (the eval
         grid's box, so the small grid is ``EvalGrid(shape, bounds_um)``) and
         ``times_s``. Each of ``tables`` (``history``, ``profiles``,
-        ``velocity``) is written as ``<name>.parquet``.
+        ``velocity``) is written as ``<name>.parquet``; ``columns`` (the declared
+        result columns, :mod:`bench.columns`) as ``columns.json``.
         """
         folder = self.artifact_dir(job_key)
         folder.mkdir(parents=True, exist_ok=True)
@@ -164,6 +169,9 @@ class ResultStore:
         for name, table in (tables or {}).items():
             if table is not None and len(table):
                 atomic_write(folder / f"{name}.parquet", lambda p, t=table: t.to_parquet(p, index=False))
+        if columns:
+            text = json.dumps(list(columns), indent=1, ensure_ascii=False)
+            atomic_write(folder / COLUMNS_FILE, lambda p: p.write_text(text, encoding="utf-8"))
         if error:
             atomic_write(folder / "error.txt", lambda p: p.write_text(error))
         return folder
@@ -188,6 +196,11 @@ class ResultStore:
         table = self.read_parts()
         atomic_write(path, lambda p: table.to_parquet(p, index=False))
         return path
+
+    def read_columns(self) -> tuple[Column, ...]:
+        """The declared columns of every stored job (``artifacts/*/columns.json``), each name once."""
+        files = sorted(self.artifacts_root.glob(f"*/{COLUMNS_FILE}")) if self.artifacts_root.exists() else []
+        return from_dicts(row for path in files for row in json.loads(path.read_text(encoding="utf-8")))
 
     def read(self) -> pd.DataFrame:
         """The run's result table (``results.parquet``; the parts if it is not yet written)."""

@@ -12,16 +12,23 @@ from functools import lru_cache
 
 import numpy as np
 
+from bench.flows import advect
 from bench.geometry import FIMicGeometry
 from bench.problem import Problem
 from bench.registry import default_registry
 from bench.synthesis import ground_truth, render_instant
+from bench.truth import Truth
 
 POINTS_PER_BEAMLET = 10_000  # one Monte Carlo batch per instant
 
 
-@lru_cache(maxsize=None)
 def poiseuille_problem(binning: int = 8, grid: int = 32) -> Problem:
+    """The problem of :func:`poiseuille_case` (what a method sees)."""
+    return poiseuille_case(binning, grid)[0]
+
+
+@lru_cache(maxsize=None)
+def poiseuille_case(binning: int = 8, grid: int = 32) -> tuple[Problem, Truth]:
     """The ``poiseuille`` dataset (t = 0 and 0.1 s) rendered in memory: EIs binned ``binning``×, truth on ``grid``³.
 
     The same rendering and ground truth as :func:`bench.dataset_store.write_synthetic`,
@@ -39,12 +46,16 @@ def poiseuille_problem(binning: int = 8, grid: int = 32) -> Problem:
         rendering = render_instant(beamlets, geometry, params=params, transport=case.transport(t))
         images.append(FIMicGeometry.bin_image(rendering.views.astype(np.float32), binning))
         truth.append(ground_truth(beamlets, eval_grid, flow=case.flow, t_s=t, max_step_s=case.max_step_s))
-    return Problem(
+    problem = Problem(
         dataset="poiseuille",
         geometry=geometry.binned(binning),
         images=np.stack(images).astype(np.float32),
         times_s=np.asarray(case.times_s, dtype=np.float64),
         eval_grid=eval_grid,
-        ground_truth=np.stack(truth).astype(np.float32),
-        beamlets=beamlets.beamlets,
     )
+    t0, t1 = (float(t) for t in case.times_s[:2])
+
+    def displacement(points_um: np.ndarray) -> np.ndarray:
+        return advect(case.flow, points_um, t0, t1, max_step_s=case.max_step_s) - points_um
+
+    return problem, Truth(np.stack(truth).astype(np.float32), beamlets.beamlets, displacement, beamlets.z_range_um)

@@ -38,7 +38,7 @@ class MARTParams(ClassicalParams):
     relaxation: float = 1.0
     """MART exponent μ, in (0, 1]."""
     eval_every: int = 1
-    """Score against the ground truth every this many iterations."""
+    """Hand the volumes to the engine for scoring every this many iterations."""
 
     relaxation_bound: ClassVar[tuple[float, bool]] = (1.0, True)
 

@@ -46,7 +46,7 @@ class RLDParams(ClassicalParams):
     relaxation: float = 1.0
     """Exponent λ of the update factor, in (0, 2); 1 is plain ML-EM."""
     eval_every: int = 5
-    """Score against the ground truth every this many iterations."""
+    """Hand the volumes to the engine for scoring every this many iterations."""
     psf_sigma_px: float = 0.0
     """Gaussian PSF of the forward model, σ in EI px (0: none)."""
 

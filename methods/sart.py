@@ -52,7 +52,7 @@ class SARTParams(ClassicalParams):
     relaxation: float = 1.0
     """SART step λ, in (0, 2)."""
     eval_every: int = 2
-    """Score against the ground truth every this many iterations."""
+    """Hand the volumes to the engine for scoring every this many iterations."""
 
 
 class SART(ClassicalMethod):

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from bench.errors import ParameterError
-from bench.plugins import Method
+from bench.plugins import Method, MonitorCallback
 from bench.problem import Problem, Reconstruction
 
 
@@ -59,7 +59,8 @@ class TemplateMethod(Method):
     profiles = {"quick": {"iterations": 5}, "paper": {}}
 
     def reconstruct(
-        self, problem: Problem, *, progress: Callable[[int, int], None] | None = None
+        self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
+        monitor: MonitorCallback | None = None,
     ) -> Reconstruction:
         """Reconstruct every instant of ``problem`` on ``problem.eval_grid``.
 
@@ -67,9 +68,11 @@ class TemplateMethod(Method):
         elemental images in ``problem.geometry.view_numbers`` order, already
         binned as ``problem.geometry.binning`` says; ``problem.geometry`` the
         calibrated views (``bench.projector.ShiftAddProjector`` builds the
-        shift-and-add system matrix from it); ``problem.times_s``. Never use
-        ``problem.ground_truth`` to reconstruct; it may only be scored in the
-        history (volume SSIM every few iterations), as the built-in methods do.
+        shift-and-add system matrix from it); ``problem.times_s``. The problem
+        holds no ground truth: the engine scores what you hand it. Call
+        ``monitor(iteration, volumes)`` every few iterations and at the last
+        one (volumes (instants, nz, ny, nx) on the eval grid, or a function
+        returning them, so producing them is not charged to your method's time).
 
         A typical body::
 
@@ -82,6 +85,8 @@ class TemplateMethod(Method):
                             "instant": 0, "loss": loss})
                 if progress is not None:
                     progress(iteration, self.params.iterations)
+                if monitor is not None and (iteration % 5 == 0 or iteration == self.params.iterations):
+                    monitor(iteration, volumes.copy())
             return Reconstruction(volumes=volumes, history=pd.DataFrame(log),
                                   iterations=self.params.iterations, device="cpu")
         """

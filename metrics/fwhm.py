@@ -7,9 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bench.columns import Column
 from bench.errors import ParameterError
 from bench.normalise import NormalisationParams, NormalisedMetric
-from bench.problem import Problem
 from bench.profiles import PROFILE_Z_UM, beamlet_at, central_beamlet, line_profile_x, profile_fwhm
 
 
@@ -46,15 +46,22 @@ class FWHM(NormalisedMetric):
     description = "FWHM of x-profiles through the central beamlet at z = −700, 0, 700 µm"
     Params = FWHMParams
 
-    def compare(self, v: np.ndarray, t: np.ndarray, problem: Problem, instant: int) -> dict[str, float]:
-        beamlet = central_beamlet(problem.beamlets)
+    def columns(self) -> tuple[Column, ...]:
+        return tuple(
+            Column(column(z, truth=truth), f"FWHM{' of the truth' if truth else ''} at z = {z:g} µm", "µm",
+                   "none", nan_ok=True, digits=".1f")
+            for z in self.params.z_um for truth in (False, True)
+        )
+
+    def compare(self, v: np.ndarray, t: np.ndarray, scoring, instant: int) -> dict[str, float]:
+        beamlet = central_beamlet(scoring.truth.beamlets)
         values: dict[str, float] = {}
         for z in self.params.z_um:
             for truth, volume in ((False, v), (True, t)):
                 width = math.nan
                 if beamlet is not None:
-                    moved = beamlet_at(problem, beamlet, instant, z)
-                    x, profile = line_profile_x(volume, problem.eval_grid, y_um=moved.y_um, z_um=z)
+                    moved = beamlet_at(scoring.truth, beamlet, instant, z)
+                    x, profile = line_profile_x(volume, scoring.grid, y_um=moved.y_um, z_um=z)
                     width = profile_fwhm(x, profile, moved, search_fwhm=self.params.search_fwhm)
                 values[column(z, truth=truth)] = width
         return values

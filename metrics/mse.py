@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from bench.columns import Column
 from bench.normalise import NormalisedMetric
+from bench.quality import mse
 
 
 class MSE(NormalisedMetric):
@@ -12,6 +14,7 @@ class MSE(NormalisedMetric):
 
     name = "mse"
     description = "mean squared error of the normalised volumes"
+    outputs = (Column("mse", "MSE (volume)", "", "lower"),)
 
-    def compare(self, v: np.ndarray, t: np.ndarray, problem, instant: int) -> dict[str, float]:
-        return {"mse": float(np.mean(np.square(v.astype(np.float64) - t)))}
+    def compare(self, v: np.ndarray, t: np.ndarray, scoring, instant: int) -> dict[str, float]:
+        return {"mse": mse(v, t)}

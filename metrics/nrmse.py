@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from bench.columns import Column
 from bench.normalise import NormalisedMetric
+from bench.quality import nrmse
 
 
 class NRMSE(NormalisedMetric):
-    """RMSE divided by max − min of the (normalised) truth; NaN for a constant truth."""
+    """RMSE over the whole volume divided by max − min of the (normalised) truth; NaN for a constant truth."""
 
     name = "nrmse"
-    description = "root-mean-square error divided by the ground truth's intensity range"
+    description = "root-mean-square error of the whole volume divided by the ground truth's intensity range"
+    outputs = (Column("nrmse", "NRMSE (volume)", "", "lower", nan_ok=True),)
 
-    def compare(self, v: np.ndarray, t: np.ndarray, problem, instant: int) -> dict[str, float]:
-        rmse = math.sqrt(float(np.mean(np.square(v.astype(np.float64) - t))))
-        span = float(t.max() - t.min())
-        return {"nrmse": rmse / span if span > 0 else math.nan}
+    def compare(self, v: np.ndarray, t: np.ndarray, scoring, instant: int) -> dict[str, float]:
+        return {"nrmse": nrmse(v, t)}

@@ -6,7 +6,9 @@ import math
 
 import numpy as np
 
+from bench.columns import Column
 from bench.normalise import NormalisedMetric
+from bench.quality import mse
 
 
 class PSNR(NormalisedMetric):
@@ -14,7 +16,8 @@ class PSNR(NormalisedMetric):
 
     name = "psnr"
     description = "peak signal-to-noise ratio 10·log10(1/MSE) of the normalised volumes, dB"
+    outputs = (Column("psnr_db", "PSNR", "dB", "higher", digits=".2f"),)
 
-    def compare(self, v: np.ndarray, t: np.ndarray, problem, instant: int) -> dict[str, float]:
-        mse = float(np.mean(np.square(v.astype(np.float64) - t)))
-        return {"psnr_db": 10.0 * math.log10(1.0 / mse) if mse > 0 else math.inf}
+    def compare(self, v: np.ndarray, t: np.ndarray, scoring, instant: int) -> dict[str, float]:
+        error = mse(v, t)
+        return {"psnr_db": 10.0 * math.log10(1.0 / error) if error > 0 else math.inf}

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bench.columns import Column
 from bench.errors import ParameterError
 from bench.normalise import NormalisationParams, NormalisedMetric
 from bench.quality import SSIM_SIGMA, volume_ssim
@@ -23,7 +24,10 @@ class SSIMParams(NormalisationParams):
 
 
 class SSIM(NormalisedMetric):
-    """Mean SSIM over Gaussian-weighted 3D windows, data range 1.
+    """Mean SSIM over Gaussian-weighted 3D windows of the whole volume, data range 1.
+
+    The thesis' figure; it rewards an empty background, so a z-smear of one
+    view scores high at t₀. The headline figure is ``mask_ssim`` (metrics/beamlet_mask.py).
 
     References
     ----------
@@ -33,8 +37,9 @@ class SSIM(NormalisedMetric):
     """
 
     name = "ssim"
-    description = "structural similarity, 3D Gaussian window σ = 1.5 voxels (Wang et al. 2004)"
+    description = "structural similarity of the whole volume, 3D Gaussian window σ = 1.5 voxels (Wang et al. 2004)"
     Params = SSIMParams
+    outputs = (Column("ssim", "SSIM (volume)", "", "higher", nan_ok=True),)
 
-    def compare(self, v: np.ndarray, t: np.ndarray, problem, instant: int) -> dict[str, float]:
+    def compare(self, v: np.ndarray, t: np.ndarray, scoring, instant: int) -> dict[str, float]:
         return {"ssim": volume_ssim(v, t, sigma=self.params.sigma)}

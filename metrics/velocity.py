@@ -2,55 +2,54 @@
 
 Computed on the reconstruction and on the ground-truth volumes themselves:
 the latter is the floor that correlation alone allows on this eval grid.
-Errors are % of the maximum true streamwise velocity.
+Errors are % of the maximum true streamwise velocity, counted on the slices
+where the truth has a beamlet.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
 
-from bench.errors import ParameterError
+from bench.columns import Column
 from bench.plugins import Metric
-from bench.problem import Problem
 from bench.velocity import CorrelationSettings, beamlet_displacements, velocity_errors
 
 
-@dataclass(frozen=True)
-class VelocityParams:
-    window_um: float = 384.0  # 64 voxels of the 256³ eval grid (thesis §4.5)
-    search_margin_um: float = 240.0
-    min_peak_ratio: float = 1.2
-    min_peak: float = 0.3
-
-    def __post_init__(self) -> None:
-        if self.min_peak_ratio < 1 or not 0 <= self.min_peak <= 1:
-            raise ParameterError("velocity.min_peak_ratio must be ≥ 1 and velocity.min_peak in [0, 1]")
-        CorrelationSettings(self.window_um, self.search_margin_um, self.min_peak_ratio, self.min_peak)
+def _columns(prefix: str, label: str, headline: bool) -> tuple[Column, ...]:
+    return (
+        Column(f"{prefix}velocity_rms_pct", f"velocity RMS error{label}", "% u_max", "lower", "pair",
+               headline=headline, nan_ok=True, digits=".3g"),
+        Column(f"{prefix}velocity_bias_pct", f"velocity bias{label}", "% u_max", "none", "pair", nan_ok=True,
+               digits=".3g"),
+        Column(f"{prefix}velocity_v_rms_pct", f"cross-stream velocity RMS error{label}", "% u_max", "lower", "pair",
+               nan_ok=True, digits=".3g"),
+        Column(f"{prefix}velocity_rejected_frac", f"rejected slices{label}", "", "lower", "pair",
+               headline=headline, digits=".3f"),
+        Column(f"{prefix}velocity_scored_slices", f"slices with a beamlet{label}", "", "none", "pair", digits=".0f"),
+    )
 
 
 class Velocity(Metric):
     name = "velocity"
     description = "beamlet velocity by slice-wise NCC vs the advected centre line: RMS error, bias, rejected"
-    Params = VelocityParams
+    Params = CorrelationSettings
     scope = "pair"
     needs_ground_truth = False
+    outputs = _columns("", "", True) + _columns("truth_", " of the truth", False)
 
-    def compute_pair(self, volumes: np.ndarray, problem: Problem) -> tuple[dict[str, float], pd.DataFrame]:
-        if problem.n_instants < 2 or not problem.beamlets or problem.true_displacement_um is None:
+    def compute_pair(self, volumes: np.ndarray, scoring) -> tuple[dict[str, float], pd.DataFrame]:
+        problem, truth = scoring.problem, scoring.truth
+        if problem.n_instants < 2 or not truth.beamlets or truth.displacement_um is None:
             return {}, pd.DataFrame()
-        p = self.params
-        settings = CorrelationSettings(p.window_um, p.search_margin_um, p.min_peak_ratio, p.min_peak)
         values: dict[str, float] = {}
         tables = []
-        sources = [("recon", volumes), ("truth", problem.ground_truth)]
-        for source, stack in sources:
+        for source, stack in (("recon", volumes), ("truth", truth.volumes)):
             if stack is None:
                 continue
-            table = beamlet_displacements(stack[0], stack[1], problem.eval_grid, problem.beamlets, problem.dt_s,
-                                          settings, problem.true_displacement_um)
+            table = beamlet_displacements(stack[0], stack[1], problem.eval_grid, truth.beamlets, problem.dt_s,
+                                          self.params, truth.displacement_um)
             prefix = "" if source == "recon" else "truth_"
             values.update({prefix + k: v for k, v in velocity_errors(table).items()})
             tables.append(table.assign(source=source))

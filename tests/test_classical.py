@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from bench.classical import ClassicalParams, resample, uniform_level
-from bench.quality import history_scores
 from bench.errors import DatasetError, ParameterError
 from bench.geometry import FIMicGeometry
 from bench.problem import EvalGrid, Problem
@@ -32,13 +31,27 @@ def _beamlets(points_um: np.ndarray, shift_x_um: float = 0.0) -> np.ndarray:
     return field.astype(np.float32)
 
 
+def _truth(shifts_um=(0.0,)) -> np.ndarray:
+    """The phantom on the eval grid, (instants, nz, ny, nx): what the test (never the method) compares with."""
+    return np.stack([_beamlets(EVAL_GRID.points_um(), s) for s in shifts_um])
+
+
 def _problem(shifts_um=(0.0,), psf_sigma_px: float = 0.0) -> tuple[Problem, ShiftAddProjector, np.ndarray]:
     projector = ShiftAddProjector(GEOMETRY, NZ, psf_sigma_px=psf_sigma_px)
     phantoms = np.stack([_beamlets(projector.grid.points_um(), s) for s in shifts_um])
     images = np.stack([projector.forward(p) for p in phantoms])
-    truth = np.stack([_beamlets(EVAL_GRID.points_um(), s) for s in shifts_um])
-    problem = Problem("beamlets", GEOMETRY, images, np.arange(len(shifts_um)) * 0.1, EVAL_GRID, ground_truth=truth)
+    problem = Problem("beamlets", GEOMETRY, images, np.arange(len(shifts_um)) * 0.1, EVAL_GRID)
     return problem, projector, phantoms
+
+
+class Recorder:
+    """A monitor that keeps every iterate handed to it (volumes or a function returning them)."""
+
+    def __init__(self) -> None:
+        self.iterates: list[tuple[int, np.ndarray]] = []
+
+    def __call__(self, iteration, volumes) -> None:
+        self.iterates.append((iteration, volumes() if callable(volumes) else np.array(volumes)))
 
 
 def _method(name: str, **overrides):
@@ -57,23 +70,33 @@ def problem():
 
 
 @pytest.fixture(scope="module")
-def results(problem):
-    return {name: _method(name, iterations=12, eval_every=4).reconstruct(problem[0]) for name in METHODS}
+def monitored(problem):
+    out = {}
+    for name in METHODS:
+        recorder = Recorder()
+        out[name] = (_method(name, iterations=12, eval_every=4).reconstruct(problem[0], monitor=recorder), recorder)
+    return out
+
+
+@pytest.fixture(scope="module")
+def results(monitored):
+    return {name: recon for name, (recon, _) in monitored.items()}
 
 
 @pytest.mark.parametrize("name", METHODS)
-def test_recovers_the_phantom_better_than_the_uniform_start(problem, results, name):
+def test_recovers_the_phantom_better_than_the_uniform_start(problem, monitored, name):
     prob, projector, _ = problem
-    reconstruction = results[name]
+    reconstruction, recorder = monitored[name]
     assert reconstruction.volumes.shape == (1, *EVAL_GRID.shape)
-    truth = prob.ground_truth[0]
+    truth = _truth()[0]
     uniform = resample(np.full(projector.shape, uniform_level(projector, prob.images[0]), np.float32),
                        projector.grid, EVAL_GRID)
     assert _nrmse(reconstruction.volumes[0], truth) < 0.25 * _nrmse(uniform, truth)
-    scores = reconstruction.history.dropna(subset=["ssim"])
-    assert scores.iteration.tolist() == [0, 4, 8, 12]
-    assert scores.ssim.iloc[-1] > 0.95 and scores.ssim.iloc[-1] > scores.ssim.iloc[0]
-    assert scores.nrmse.iloc[-1] < 0.5 * scores.nrmse.iloc[0]
+    # Iterates go to the monitor at the cadence, the last one being the returned volumes.
+    assert [i for i, _ in recorder.iterates] == [0, 4, 8, 12]
+    errors = [_nrmse(v[0] * truth.max() / v[0].max(), truth) for _, v in recorder.iterates]
+    assert errors[-1] < 0.5 * errors[0]
+    np.testing.assert_array_equal(recorder.iterates[-1][1], reconstruction.volumes)
 
 
 @pytest.mark.parametrize("name", ["sart", "rld"])
@@ -86,7 +109,7 @@ def test_residual_decreases_monotonically_on_consistent_data(results, name):
 def test_history_is_tidy(results):
     for name, reconstruction in results.items():
         history = reconstruction.history
-        assert list(history.columns) == ["instant", "iteration", "wall_s", "residual", "ssim", "nrmse"]
+        assert list(history.columns) == ["instant", "iteration", "wall_s", "residual"]
         assert history.iteration.tolist() == list(range(13))
         assert np.all(np.diff(history.wall_s) >= 0)
         assert reconstruction.iterations == 12
@@ -102,18 +125,22 @@ def test_outputs_are_non_negative_on_noisy_data(problem, name):
     reconstruction = _method(name, iterations=4).reconstruct(noisy_problem)
     assert reconstruction.volumes.min() >= 0
     assert np.isfinite(reconstruction.volumes).all()
-    assert reconstruction.history[["ssim", "nrmse"]].isna().all().all()  # no ground truth
 
 
-def test_instants_are_reconstructed_independently():
+def test_instants_are_reconstructed_independently_in_lockstep():
     prob, _, _ = _problem(shifts_um=(0.0, 40.0))
     calls = []
-    reconstruction = _method("sart", iterations=3).reconstruct(prob, progress=lambda d, t: calls.append((d, t)))
-    assert calls == [(d, 6) for d in range(1, 7)]
+    recorder = Recorder()
+    reconstruction = _method("sart", iterations=3, eval_every=1).reconstruct(prob, progress=lambda d, t: calls.append((d, t)),
+                                                               monitor=recorder)
+    assert calls == [(d, 3) for d in range(1, 4)]
     assert reconstruction.history.groupby("instant").size().tolist() == [4, 4]
+    assert [i for i, _ in recorder.iterates] == [0, 1, 2, 3]
+    assert all(v.shape == (2, *EVAL_GRID.shape) for _, v in recorder.iterates)
+    truths = _truth((0.0, 40.0))
     for instant in range(2):
-        truth = prob.ground_truth[instant]
-        other = prob.ground_truth[1 - instant]
+        truth = truths[instant]
+        other = truths[1 - instant]
         volume = reconstruction.volumes[instant]
         assert _nrmse(volume, truth) < _nrmse(volume, other)
 
@@ -124,17 +151,19 @@ def test_rld_with_the_psf_of_the_data_deblurs():
     with_psf = _method("rld", iterations=15, psf_sigma_px=1.0).reconstruct(prob)
     without = _method("rld", iterations=15).reconstruct(prob)
     assert with_psf.info["psf_sigma_px"] == 1.0
-    truth = prob.ground_truth[0]
+    truth = _truth()[0]
     assert _nrmse(with_psf.volumes[0], truth) < 0.5 * _nrmse(without.volumes[0], truth)
     assert abs(with_psf.volumes.max() - truth.max()) < 0.5 * abs(without.volumes.max() - truth.max())
 
 
 def test_time_budget_stops_early(problem):
-    reconstruction = _method("rld", iterations=50, time_budget_s=1e-9).reconstruct(problem[0])
+    recorder = Recorder()
+    reconstruction = _method("rld", iterations=50, time_budget_s=1e-9, eval_every=10).reconstruct(
+        problem[0], monitor=recorder)
     assert reconstruction.iterations == 1
-    assert reconstruction.info["stopped_by_time_budget"] == [True]
+    assert reconstruction.info["stopped_by_time_budget"] is True
     assert reconstruction.history.iteration.tolist() == [0, 1]
-    assert np.isfinite(reconstruction.history.ssim.iloc[-1])  # the last state is always scored
+    assert [i for i, _ in recorder.iterates] == [0, 1]  # the last state is always handed to the monitor
 
 
 def test_mart_start_zeroes_voxels_behind_dark_pixels(problem):
@@ -201,12 +230,3 @@ def test_resample_is_exact_for_a_linear_field():
                                   field(source.points_um()).astype(np.float32))
     far = EvalGrid(shape=(2, 2, 2), bounds_um=((500.0, 600.0), (500.0, 600.0), (500.0, 600.0)))
     assert np.all(resample(field(source.points_um()), source, far) == 0)
-
-
-def test_volume_scores_are_invariant_to_gain_and_offset():
-    rng = np.random.default_rng(4)
-    truth = rng.random((12, 14, 16))
-    assert history_scores(truth, truth) == pytest.approx({"ssim": 1.0, "nrmse": 0.0})
-    noisy = truth + 0.1 * rng.random(truth.shape)
-    assert history_scores(3 * noisy + 1, truth) == pytest.approx(history_scores(noisy, truth))
-    assert history_scores(noisy, truth)["ssim"] < 1

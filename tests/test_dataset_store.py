@@ -89,20 +89,48 @@ def test_same_parameters_give_the_same_bytes(built, tmp_path):
     assert a.tobytes() == b.tobytes()
 
 
-def test_load_problem(built):
-    problem = dataset_store.load_problem(built)
+def test_load_problem_and_truth(built):
+    problem, truth = dataset_store.load_case(built)
     meta = problem.meta
     assert problem.images.shape == (2, 19, 454, 454) and problem.images.dtype == np.float32
-    assert problem.ground_truth.shape == (2, 32, 32, 32) and problem.dt_s == pytest.approx(0.1)
-    assert problem.geometry.view_numbers == tuple(range(1, 20)) and len(problem.beamlets) == 6
+    assert truth.volumes.shape == (2, 32, 32, 32) and problem.dt_s == pytest.approx(0.1)
+    assert problem.geometry.view_numbers == tuple(range(1, 20)) and len(truth.beamlets) == 6
     stack = tifffile.imread(built / "views_t0.tif")
     np.testing.assert_allclose(problem.images[0], stack / meta["intensity_scale"], rtol=1e-6)
     # Scale-free units: Σ pixels × s² of the central view is Σ_b ∫E₀ dV, up to 16-bit rounding.
-    beamlets = BeamletArray(problem.beamlets, tuple(meta["beamlet_z_range_um"]))
-    total = sum(beamlets.volume_um3(b) for b in problem.beamlets)
+    beamlets = BeamletArray(truth.beamlets, truth.z_range_um)
+    total = sum(beamlets.volume_um3(b) for b in truth.beamlets)
     central = problem.images[0, problem.geometry.view_numbers.index(10)].sum()
     assert central * problem.geometry.um_per_px**2 == pytest.approx(total, rel=2e-3)
-    np.testing.assert_array_equal(problem.ground_truth[0], ground_truth(beamlets, problem.eval_grid))
+    np.testing.assert_array_equal(truth.volumes[0], ground_truth(beamlets, problem.eval_grid))
+    # Poiseuille moves the centre line by u(z)·Δt.
+    moved = truth.displacement_um(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 450.0]]))
+    np.testing.assert_allclose(moved[:, 0], [40.0, 30.0], rtol=1e-9)
+
+
+def test_a_method_cannot_reach_the_truth(built):
+    """Nothing a method receives holds the truth volumes, the beamlets, the flow or its parameters."""
+    problem, truth = dataset_store.load_case(built)
+    assert not hasattr(problem, "ground_truth") and not hasattr(problem, "beamlets")
+    assert set(problem.meta) <= set(dataset_store.IMAGING_META)
+    assert not {"beamlets", "params", "flow", "beamlet_z_range_um", "seed"} & set(problem.meta)
+
+    def arrays(value, depth=0):
+        if isinstance(value, np.ndarray):
+            yield value
+        elif depth < 4 and isinstance(value, dict):
+            for item in value.values():
+                yield from arrays(item, depth + 1)
+        elif depth < 4 and isinstance(value, (list, tuple)):
+            for item in value:
+                yield from arrays(item, depth + 1)
+        elif depth < 4 and hasattr(value, "__dict__") and not callable(value):
+            for item in vars(value).values():
+                yield from arrays(item, depth + 1)
+
+    for array in arrays(problem):
+        assert array.shape[-3:] != truth.volumes.shape[-3:] or not np.array_equal(array, truth.volumes[..., :, :, :])
+    assert not any(callable(v) for v in vars(problem).values())
 
     binned = dataset_store.load_problem(built, views=(9, 10, 11), binning=2)
     assert binned.images.shape == (2, 3, 227, 227) and binned.geometry.binning == 2
@@ -200,9 +228,9 @@ def test_turbulent_builds_with_synthetic_field_and_with_a_cutout(tmp_path):
     meta = json.loads((path / "meta.json").read_text())
     unit = meta["flow"]["convective_time_s"]
     assert meta["times_s"][1] == pytest.approx(0.026 * unit) and meta["flow"]["kind"] == "synthetic channel"
-    problem = dataset_store.load_problem(path, binning=4)
+    problem, truth = dataset_store.load_case(path, binning=4)
     assert problem.images.shape == (2, 19, 113, 113)
-    assert not np.array_equal(problem.ground_truth[0], problem.ground_truth[1])
+    assert not np.array_equal(truth.volumes[0], truth.volumes[1])
 
     # A uniform-flow cutout: the ground truth at t1 is the t0 field shifted by u·t1 along x.
     u0 = 2.0e6  # µm/s, so u·t1 ≈ 34 µm
@@ -213,8 +241,8 @@ def test_turbulent_builds_with_synthetic_field_and_with_a_cutout(tmp_path):
     np.savez(cutout, x=x, y=x, z=z, u=np.full(shape, u0), v=np.zeros(shape), w=np.zeros(shape))
     overrides = {**small, "grid": 32, "velocity_file": str(cutout)}
     path = dataset_store.ensure_dataset("turbulent", root=tmp_path, overrides=overrides, progress=False)
-    problem = dataset_store.load_problem(path, views=(10,), binning=8)
-    grid, truth = problem.eval_grid, problem.ground_truth
+    problem, case_truth = dataset_store.load_case(path, views=(10,), binning=8)
+    grid, truth = problem.eval_grid, case_truth.volumes
     params = default_registry().get("datasets", "turbulent").make_params("paper", overrides)
     beamlets = params.beamlet_array()
     points = grid.points_um() - np.array([u0 * problem.times_s[1], 0.0, 0.0])

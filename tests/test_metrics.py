@@ -20,10 +20,12 @@ from skimage.metrics import (
 )
 
 from bench.errors import ParameterError
+from bench.evaluation import Scoring
 from bench.geometry import FIMicGeometry
 from bench.normalise import least_squares_gain, normalise_pair
 from bench.problem import Beamlet, EvalGrid, Problem
 from bench.profiles import central_beamlet, half_maximum_width, line_profile_x, peak_height, profile_fwhm
+from bench.truth import Truth
 
 ROOT = Path(__file__).resolve().parent.parent
 SIGMA_PER_FWHM = 1 / (2 * math.sqrt(2 * math.log(2)))  # σ = FWHM / 2.3548
@@ -50,11 +52,19 @@ def beamlet_volume(grid: EvalGrid, beamlets: tuple[Beamlet, ...], shift_x_um: fl
     return volume.astype(np.float32)
 
 
-def make_problem(grid: EvalGrid, truth: np.ndarray, beamlets: tuple[Beamlet, ...]) -> Problem:
+def scoring_of(recon: np.ndarray, truth: np.ndarray, beamlets: tuple[Beamlet, ...] = (),
+               displacement=None, z_range_um=None) -> Scoring:
+    """What a metric sees when the engine scores ``recon`` against ``truth`` (volumes or stacks of them),
+    on an eval grid of their shape over the default box."""
+    recon, truth = np.asarray(recon), np.asarray(truth)
+    truth = truth if truth.ndim == 4 else truth[None]
+    recon = recon if recon.ndim == 4 else recon[None]
+    grid = EvalGrid(truth.shape[1:])
     geometry = FIMicGeometry.default().binned(8)
     n = len(geometry.view_numbers)
     images = np.zeros((truth.shape[0], n, geometry.ei_size_px, geometry.ei_size_px), np.float32)
-    return Problem("test", geometry, images, np.arange(truth.shape[0]) * 0.1, grid, truth, beamlets)
+    problem = Problem("test", geometry, images, np.arange(truth.shape[0]) * 0.1, grid)
+    return Scoring(problem, Truth(truth, beamlets, displacement, z_range_um), recon)
 
 
 # DESIGN.md §3: 3 × 2 beamlets, 500 µm apart, FWHM 90 µm.
@@ -77,12 +87,11 @@ def test_ssim_psnr_nrmse_mse_equal_scikit_image(pair, normalisation):
     v32, t32 = normalise_pair(recon, truth, normalisation)
     # SSIM runs in float32 (memory at 256³); PSNR/NRMSE/MSE accumulate in float64.
     v, t = v32.astype(np.float64), t32.astype(np.float64)
-    kw = {"problem": None, "instant": 0}
     params = {"normalisation": normalisation}
 
     def value(name: str) -> dict[str, float]:
         cls = load_metric(name)
-        return cls(cls.make_params("paper", params)).compute(recon, truth, **kw)
+        return cls(cls.make_params("paper", params)).compute(recon, scoring_of(recon, truth), 0)
 
     expected_ssim = structural_similarity(
         t32, v32, data_range=1.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
@@ -99,17 +108,19 @@ def test_identical_volumes_are_perfect(pair):
     ssim, psnr, nrmse = load_metric("ssim")(), load_metric("psnr")(), load_metric("nrmse")()
     # A gain and an offset do not matter after normalisation.
     recon = 5.0 * truth + 1.0
-    assert ssim.compute(recon, truth, None, 0)["ssim"] == pytest.approx(1.0, abs=1e-6)
-    assert psnr.compute(recon, truth, None, 0)["psnr_db"] > 60
-    assert nrmse.compute(recon, truth, None, 0)["nrmse"] < 1e-3
+    scoring = scoring_of(recon, truth)
+    assert ssim.compute(recon, scoring, 0)["ssim"] == pytest.approx(1.0, abs=1e-6)
+    assert psnr.compute(recon, scoring, 0)["psnr_db"] > 60
+    assert nrmse.compute(recon, scoring, 0)["nrmse"] < 1e-3
 
 
 def test_worse_reconstruction_scores_worse(pair):
     recon, truth = pair
     worse = gaussian_filter1d(recon, 3.0, axis=1)
     ssim, psnr = load_metric("ssim")(), load_metric("psnr")()
-    assert ssim.compute(worse, truth, None, 0)["ssim"] < ssim.compute(recon, truth, None, 0)["ssim"]
-    assert psnr.compute(worse, truth, None, 0)["psnr_db"] < psnr.compute(recon, truth, None, 0)["psnr_db"]
+    bad, good = scoring_of(worse, truth), scoring_of(recon, truth)
+    assert ssim.compute(worse, bad, 0)["ssim"] < ssim.compute(recon, good, 0)["ssim"]
+    assert psnr.compute(worse, bad, 0)["psnr_db"] < psnr.compute(recon, good, 0)["psnr_db"]
 
 
 # ------------------------------------------------------------------ normalisation
@@ -212,8 +223,7 @@ def test_fwhm_metric_measures_blur_in_quadrature():
     truth = beamlet_volume(grid, BEAMLETS)
     blur_um = 30.0
     recon = gaussian_filter1d(truth, blur_um / grid.spacing_um[0], axis=2, mode="constant")
-    problem = make_problem(grid, truth[None], BEAMLETS)
-    values = load_metric("fwhm")().compute(recon, truth, problem, 0)
+    values = load_metric("fwhm")().compute(recon, scoring_of(recon, truth, BEAMLETS), 0)
     assert set(values) == {f"fwhm{s}_um_z{z}" for s in ("", "_truth") for z in ("-700", "0", "700")}
     expected = 2 * math.sqrt(2 * math.log(2)) * math.hypot(90.0 * SIGMA_PER_FWHM, blur_um)
     dx = grid.spacing_um[0]
@@ -226,9 +236,8 @@ def test_fwhm_metric_follows_the_true_displacement_at_t1():
     grid = EvalGrid((9, 32, 256))  # dx = 6 µm
     shift = 250.0  # beyond the ±135 µm search window around the t0 centre
     truth = np.stack([beamlet_volume(grid, BEAMLETS), beamlet_volume(grid, BEAMLETS, shift_x_um=shift)])
-    problem = make_problem(grid, truth, BEAMLETS)
-    problem.true_displacement_um = lambda points: np.tile([shift, 0.0, 0.0], (len(points), 1))
-    values = load_metric("fwhm")().compute(truth[1], truth[1], problem, 1)
+    scoring = scoring_of(truth, truth, BEAMLETS, lambda points: np.tile([shift, 0.0, 0.0], (len(points), 1)))
+    values = load_metric("fwhm")().compute(truth[1], scoring, 1)
     assert values["fwhm_truth_um_z0"] == pytest.approx(90.0, abs=1.0)
     assert values["fwhm_um_z700"] == pytest.approx(90.0, abs=1.0)
 
@@ -236,5 +245,83 @@ def test_fwhm_metric_follows_the_true_displacement_at_t1():
 def test_fwhm_metric_without_beamlets_gives_nan():
     grid = EvalGrid((9, 16, 32))
     truth = np.zeros((1, *grid.shape), np.float32)
-    values = load_metric("fwhm")().compute(truth[0], truth[0], make_problem(grid, truth, ()), 0)
+    values = load_metric("fwhm")().compute(truth[0], scoring_of(truth, truth), 0)
     assert len(values) == 6 and all(math.isnan(v) for v in values.values())
+
+
+# ------------------------------------------------------------------ beamlet mask, ghosts, elongation
+def test_beamlet_mask_is_the_truth_above_10_percent_dilated_by_half_a_fwhm():
+    grid = EvalGrid((4, 128, 128))  # 12 µm lateral voxels
+    beamlet = (Beamlet(0.0, 0.0),)
+    truth = beamlet_volume(grid, beamlet)
+    mask = Truth(truth[None], beamlet).beamlet_mask(0, grid)
+    x = grid.axis_um("x")
+    inside = np.abs(x[mask[0, 64]])
+    radius = 90.0 * SIGMA_PER_FWHM * math.sqrt(2 * math.log(10)) + 45.0  # 10 % level + FWHM/2 = 127 µm
+    assert inside.max() == pytest.approx(radius, abs=18.0)  # within 1.5 voxels: the dilation is discrete
+
+
+def test_mask_ssim_and_nrmse_equal_scikit_image_over_the_mask(pair):
+    recon, truth = pair
+    metric = load_metric("beamlet_mask")()
+    scoring = scoring_of(recon, truth, BEAMLETS)
+    values = metric.compute(recon, scoring, 0)
+    mask = scoring.mask(0)
+    v, t = normalise_pair(recon, truth, "percentile")
+    _, full = structural_similarity(t, v, data_range=1.0, gaussian_weights=True, sigma=1.5,
+                                    use_sample_covariance=False, full=True)
+    assert values["mask_ssim"] == pytest.approx(full[mask].mean(), rel=1e-9)
+    expected = math.sqrt(mean_squared_error(t[mask].astype(np.float64), v[mask].astype(np.float64))) / np.ptp(t)
+    assert values["mask_nrmse"] == pytest.approx(expected, rel=1e-9)
+    assert 0 < mask.mean() < 0.5
+
+
+def test_ghost_fraction_separates_a_smear_from_the_truth():
+    grid = EvalGrid((16, 64, 64))
+    truth = beamlet_volume(grid, BEAMLETS)
+    metric = load_metric("beamlet_mask")()
+    exact = metric.compute(truth, scoring_of(truth, truth, BEAMLETS), 0)["ghost_fraction"]
+    smeared = gaussian_filter1d(truth, 6.0, axis=2) + 0.05  # streaks along x and a background
+    ghosts = metric.compute(smeared, scoring_of(smeared, truth, BEAMLETS), 0)["ghost_fraction"]
+    assert exact < 0.02 and ghosts > 0.5  # the truth keeps only its tails (coarser on 24 µm voxels)
+
+
+def _finite_beamlets(grid: EvalGrid, half_length_um: float, smear_um: float = 0.0) -> np.ndarray:
+    """The beamlets cut to |z| ≤ half_length (a smooth cut: a Gaussian of ``smear_um`` along z, or hard)."""
+    z = grid.axis_um("z")
+    if smear_um > 0:
+        from scipy.special import erf
+
+        s = smear_um * math.sqrt(2)
+        weight = 0.5 * (erf((z + half_length_um) / s) - erf((z - half_length_um) / s))
+    else:
+        weight = (np.abs(z) <= half_length_um).astype(float)
+    return (beamlet_volume(grid, BEAMLETS) * weight[:, None, None]).astype(np.float32)
+
+
+def test_elongation_of_finite_beamlets():
+    grid = EvalGrid((120, 32, 64))  # 15 µm slices
+    truth = _finite_beamlets(grid, 300.0, smear_um=10.0)
+    metric = load_metric("elongation")()
+    exact = metric.compute(truth, scoring_of(truth, truth, BEAMLETS, z_range_um=(-300.0, 300.0)), 0)
+    assert exact["axial_length_truth_um"] == pytest.approx(600.0, abs=15.0)
+    assert exact["elongation_um"] == pytest.approx(0.0, abs=1e-9) and exact["peak_variation"] < 0.05
+    longer = _finite_beamlets(grid, 400.0, smear_um=10.0)  # reconstructed 200 µm too long
+    values = metric.compute(longer, scoring_of(longer, truth, BEAMLETS, z_range_um=(-300.0, 300.0)), 0)
+    assert values["elongation_um"] == pytest.approx(200.0, abs=15.0)
+    assert values["axial_length_um"] == pytest.approx(values["axial_length_truth_um"] + values["elongation_um"])
+
+
+def test_elongation_is_undefined_for_beamlets_through_the_volume():
+    grid = EvalGrid((30, 32, 64))
+    truth = beamlet_volume(grid, BEAMLETS)
+    values = load_metric("elongation")().compute(truth, scoring_of(truth, truth, BEAMLETS, z_range_um=(-900, 900)), 0)
+    assert all(math.isnan(v) for v in values.values())
+
+
+def test_a_z_smear_of_finite_beamlets_reaches_the_volume_faces():
+    grid = EvalGrid((60, 32, 64))
+    truth = _finite_beamlets(grid, 300.0)
+    smear = np.broadcast_to(truth.sum(axis=0), truth.shape).astype(np.float32)
+    values = load_metric("elongation")().compute(smear, scoring_of(smear, truth, BEAMLETS, z_range_um=(-300, 300)), 0)
+    assert values["axial_length_um"] == pytest.approx(1800.0)  # the box height: a lower bound

@@ -16,18 +16,19 @@ NRMSE_TOLERANCE = 0.015
 
 
 @pytest.fixture(scope="module")
-def problem(tmp_path_factory):
+def case(tmp_path_factory):
     root = tmp_path_factory.mktemp("data")
     path = dataset_store.ensure_dataset("poiseuille", root=root, overrides={"grid": 96}, progress=False)
-    return dataset_store.load_problem(path, views=(1, 5, 10, 12, 19), binning=4)
+    return dataset_store.load_case(path, views=(1, 5, 10, 12, 19), binning=4)
 
 
 @pytest.mark.parametrize("instant", [0, 1])
-def test_projected_ground_truth_matches_monte_carlo_views(problem, instant):
+def test_projected_ground_truth_matches_monte_carlo_views(case, instant):
+    problem, truth = case
     geometry = problem.geometry
     projector = ShiftAddProjector(geometry, isotropic_nz(geometry, problem.eval_grid.bounds_um),
                                   bounds_um=problem.eval_grid.bounds_um)
-    volume = resample(problem.ground_truth[instant], problem.eval_grid, projector.grid)
+    volume = resample(truth.volumes[instant], problem.eval_grid, projector.grid)
     predicted = projector.forward(volume.astype(np.float32))
     measured = problem.images[instant]
     gain = float(np.vdot(predicted, measured) / np.vdot(predicted, predicted))

@@ -22,6 +22,7 @@ from bench.errors import BenchError
 from bench.geometry import FIMicGeometry
 from bench.normalise import normalise_pair
 from bench.problem import Beamlet, EvalGrid, Problem
+from bench.truth import Truth
 from bench import resources
 from bench.resources import ResourceMeter
 from bench.results import ARTIFACT_SIZE, SCHEMA_VERSION, ResultStore, atomic_write, downsample, read_results
@@ -62,21 +63,21 @@ class Exact(Method):
     Params = ExactParams
     profiles = {"quick": {"iterations": 2}, "paper": {}}
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         CALLS.append((self.name, problem.dataset))
         for i in range(self.params.iterations):
             progress(i + 1, self.params.iterations)
-        return _result(self.params.gain * problem.ground_truth, self.params.iterations)
+        return _result(self.params.gain * problem.meta["volumes"], self.params.iterations)
 
 
 class Noisy(Method):
     name = "noisy"
     description = "ground truth plus seeded noise (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         CALLS.append((self.name, problem.dataset))
         rng = np.random.default_rng(0)
-        return _result(problem.ground_truth + 0.1 * rng.standard_normal(problem.ground_truth.shape))
+        return _result(problem.meta["volumes"] + 0.1 * rng.standard_normal(problem.meta["volumes"].shape))
 
 
 @dataclass(frozen=True)
@@ -89,16 +90,16 @@ class OnDevice(Method):
     description = "reports its device parameter (test double)"
     Params = DeviceParams
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         CALLS.append((self.name, problem.dataset))
-        return _result(problem.ground_truth, device=self.params.device)
+        return _result(problem.meta["volumes"], device=self.params.device)
 
 
 class Broken(Method):
     name = "broken"
     description = "raises (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         CALLS.append((self.name, problem.dataset))
         raise RuntimeError("diverged at iteration 3")
 
@@ -107,9 +108,9 @@ class NaNs(Method):
     name = "nans"
     description = "returns a NaN voxel (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         CALLS.append((self.name, problem.dataset))
-        volumes = problem.ground_truth.copy()
+        volumes = problem.meta["volumes"].copy()
         volumes[0, 1, 2, 3] = np.nan
         return _result(volumes)
 
@@ -118,20 +119,51 @@ class WrongShape(Method):
     name = "wrongshape"
     description = "returns one z-slice too few (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         CALLS.append((self.name, problem.dataset))
-        return _result(problem.ground_truth[:, 1:])
+        return _result(problem.meta["volumes"][:, 1:])
 
 
 class Interrupted(Method):
     name = "interrupted"
     description = "Ctrl-C during its second job (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         CALLS.append((self.name, problem.dataset))
         if sum(1 for c in CALLS if c[0] == self.name) == 2:
             raise KeyboardInterrupt
+        return _result(problem.meta["volumes"])
+
+
+class Cheat(Method):
+    name = "cheat"
+    description = "tries to read the ground truth from the problem (test double)"
+
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         return _result(problem.ground_truth)
+
+
+class Converging(Method):
+    name = "converging"
+    description = "reports three iterates approaching the truth, returns the last (test double)"
+
+    def reconstruct(self, problem, *, progress=None, monitor=None):
+        truth = problem.meta["volumes"]
+        rng = np.random.default_rng(1)
+        noise = rng.standard_normal(truth.shape).astype(np.float32)
+        for iteration in (1, 2, 3):
+            volumes = (truth + 0.3 / iteration * noise).astype(np.float32)
+            monitor(iteration, volumes if iteration < 3 else (lambda v=volumes: v))
+        return _result(volumes, iterations=3)
+
+
+class BadIterate(Method):
+    name = "baditerate"
+    description = "reports an iterate of the wrong shape (test double)"
+
+    def reconstruct(self, problem, *, progress=None, monitor=None):
+        monitor(1, problem.meta["volumes"][:1])
+        return _result(problem.meta["volumes"])
 '''
 
 DATASETS = '''
@@ -162,7 +194,8 @@ class TinyB(Dataset):
 GRID = EvalGrid((12, 16, 64))
 BEAMLETS = tuple(Beamlet(x, y) for y in (-250.0, 250.0) for x in (-500.0, 0.0, 500.0))
 ALL_METRICS = ("ssim", "psnr_db", "nrmse", "mse", "fwhm_um_z-700", "fwhm_um_z0", "fwhm_um_z700",
-               "fwhm_truth_um_z-700", "fwhm_truth_um_z0", "fwhm_truth_um_z700")
+               "fwhm_truth_um_z-700", "fwhm_truth_um_z0", "fwhm_truth_um_z700", "mask_ssim", "mask_nrmse",
+               "ghost_fraction", "elongation_um")
 
 
 def beamlet_truth(shift_um: float) -> np.ndarray:
@@ -188,13 +221,15 @@ class FakeStore:
         path.mkdir(parents=True, exist_ok=True)
         return path
 
-    def load_problem(self, path, *, views, binning):
+    def load_case(self, path, *, views, binning):
+        """A problem whose ``meta["volumes"]`` leaks the truth to the test doubles (never in real datasets)."""
         self.loaded.append((Path(path).name, views, binning))
         geometry = FIMicGeometry.default().subset(views).binned(binning)
         n_views, size = len(geometry.view_numbers), geometry.ei_size_px
         truth = beamlet_truth(20.0)
         images = np.zeros((2, n_views, size, size), np.float32)
-        return Problem(Path(path).name, geometry, images, np.array([0.0, 0.1]), GRID, truth, BEAMLETS)
+        problem = Problem(Path(path).name, geometry, images, np.array([0.0, 0.1]), GRID, {"volumes": truth})
+        return problem, Truth(truth, BEAMLETS)
 
 
 @pytest.fixture()
@@ -220,7 +255,7 @@ def do_run(registry, tmp_path, store, *, methods="exact", datasets="tiny_a,tiny_
     plan = make_plan(registry, methods=methods, datasets=datasets, profile=profile, assignments=assignments,
                      views=views, device=device)
     outcome = run(plan, out=tmp_path / "results", data_root=tmp_path / "data", progress=False,
-                  ensure_dataset=store.ensure_dataset, load_problem=store.load_problem)
+                  ensure_dataset=store.ensure_dataset, load_case=store.load_case)
     return plan, outcome
 
 
@@ -270,7 +305,12 @@ def test_artifacts_are_small_and_complete(plugins, tmp_path):
         restored = saved["recon"].astype(np.float32) * saved["recon_scale"]
         assert np.allclose(restored, 2.0 * beamlet_truth(20.0), atol=2e-3 * restored.max())
         assert np.allclose(saved["bounds_um"], GRID.bounds_um)
-    assert list(pd.read_parquet(folder / "history.parquet")["loss"]) == [1.0, 0.5]
+    history = pd.read_parquet(folder / "history.parquet")
+    # The method's own diagnostics (loss at iterations 1, 2 of instant 0) joined with the engine's scores of
+    # its final volumes (it reported no iterate), both instants at its last iteration.
+    assert history[["iteration", "instant"]].values.tolist() == [[1, 0], [2, 0], [2, 1]]
+    assert history["loss"].tolist()[:2] == [1.0, 0.5] and history["ssim"].notna().tolist() == [False, True, True]
+    assert json.loads((folder / "columns.json").read_text())[0]["name"] == "wall_s"
     profiles = pd.read_parquet(folder / "profiles.parquet")
     assert set(profiles["z_um"]) == {-700.0, 0.0, 700.0} and set(profiles["instant"]) == {0, 1}
     assert (outcome.run_dir / "parts" / f"{key}.parquet").exists()
@@ -333,11 +373,123 @@ def test_a_failing_method_is_recorded_and_the_others_still_run(plugins, tmp_path
 
 
 @pytest.mark.parametrize(("method", "message"), [("nans", "1 NaN or infinite voxels"),
-                                                 ("wrongshape", "expected (2, 12, 16, 64)")])
+                                                 ("wrongshape", "expected (2, 12, 16, 64)"),
+                                                 ("cheat", "AttributeError: 'Problem' object has no attribute "
+                                                           "'ground_truth'"),
+                                                 ("baditerate", "the iterate of iteration 1 have shape (1, 12, 16, 64)")])
 def test_invalid_volumes_are_recorded_as_failed(plugins, tmp_path, method, message):
     _, outcome = do_run(plugins, tmp_path, FakeStore(), methods=method, datasets="tiny_a")
     assert set(outcome.table["status"]) == {"failed"} and outcome.failed
     assert outcome.table["error"].str.contains(message, regex=False).all()
+
+
+def test_a_bad_iterate_fails_its_job_and_leaves_stored_results_alone(plugins, tmp_path):
+    store = FakeStore()
+    plan, first = do_run(plugins, tmp_path, store, methods="exact,baditerate", datasets="tiny_a")
+    exact = next(job.key for job in plan.jobs() if job.method.name == "exact")
+    part = first.run_dir / "parts" / f"{exact}.parquet"
+    before = part.read_bytes()
+    _, outcome = do_run(plugins, tmp_path, store, methods="exact,baditerate", datasets="tiny_a")
+    assert outcome.skipped == [exact] and part.read_bytes() == before
+    bad = outcome.table[outcome.table["method"] == "baditerate"]
+    assert set(bad["status"]) == {"failed"} and bad["error"].str.contains("expected (2, 12, 16, 64)", regex=False).all()
+
+
+def test_history_at_the_last_iterate_equals_the_result_rows(plugins, tmp_path):
+    _, outcome = do_run(plugins, tmp_path, FakeStore(), methods="converging", datasets="tiny_a")
+    rows = outcome.table.sort_values("instant")
+    history = pd.read_parquet(outcome.run_dir / "artifacts" / rows["job_key"].iloc[0] / "history.parquet")
+    assert sorted(set(history["iteration"])) == [1, 2, 3]  # the reported iterates, nothing added
+    last = history[history["iteration"] == 3].sort_values("instant")
+    declared = [c["name"] for c in json.loads((outcome.run_dir / "artifacts" / rows["job_key"].iloc[0]
+                                               / "columns.json").read_text())]
+    scored = [c for c in declared if c in last and c not in ("wall_s", "cpu_s", "iterations")]
+    assert {"ssim", "mask_nrmse", "ghost_fraction", "fwhm_um_z0"} <= set(scored)
+    for column in scored:
+        np.testing.assert_allclose(last[column].to_numpy(float), rows[column].to_numpy(float), equal_nan=True,
+                                   err_msg=column)
+    # The scores improve as the iterates approach the truth.
+    first = history[history["iteration"] == 1]
+    assert (first["mask_nrmse"].to_numpy() > last["mask_nrmse"].to_numpy()).all()
+    assert np.all(np.diff(history.groupby("iteration")["wall_s"].first().to_numpy()) >= 0)
+
+
+METRIC_FILES = {
+    "extra.py": '''
+from bench.columns import Column
+from bench.plugins import Metric
+
+
+class PeakRatio(Metric):
+    name = "peak_ratio"
+    description = "reconstructed over true maximum (a plug-in metric of the test)"
+    outputs = (Column("peak_ratio", "peak ratio", "", "none", headline=True),)
+
+    def compute(self, volume, scoring, instant):
+        return {"peak_ratio": float(volume.max() / scoring.truth.volumes[instant].max())}
+''',
+    "undeclared.py": '''
+from bench.columns import Column
+from bench.plugins import Metric
+
+
+class Undeclared(Metric):
+    name = "undeclared"
+    description = "returns a column it did not declare"
+    outputs = (Column("declared_one", "declared", "", "none"),)
+
+    def compute(self, volume, scoring, instant):
+        return {"declared_one": 1.0, "surprise": 2.0}
+''',
+    "nan_metric.py": '''
+from bench.columns import Column
+from bench.plugins import Metric
+
+
+class NaNMetric(Metric):
+    name = "nan_metric"
+    description = "returns NaN for a column declared a number"
+    outputs = (Column("always_nan", "never defined", "", "lower"),)
+
+    def compute(self, volume, scoring, instant):
+        return {"always_nan": float("nan")}
+''',
+    "malformed.py": '''
+from bench.columns import Column
+from bench.plugins import Metric
+
+
+class Malformed(Metric):
+    name = "malformed"
+    description = "declares its columns as a dict"
+
+    def columns(self):
+        return {"name": "oops"}
+
+    def compute(self, volume, scoring, instant):
+        return {"oops": 1.0}
+''',
+}
+
+
+def test_metrics_declare_their_columns_and_misbehaving_ones_are_skipped(plugins, tmp_path):
+    folder = tmp_path / "extra_plugins"
+    (folder / "metrics").mkdir(parents=True)
+    for name, text in METRIC_FILES.items():
+        (folder / "metrics" / name).write_text(textwrap.dedent(text))
+    registry = plugin_registry.discover([tmp_path / "extra_plugins"], use_entry_points=False)
+    for kind in ("methods", "datasets", "metrics"):
+        registry.plugins[kind] = {**plugins.plugins[kind], **registry.plugins[kind]}
+    _, outcome = do_run(registry, tmp_path, FakeStore(), methods="exact", datasets="tiny_a")
+    table = outcome.table
+    assert set(table["status"]) == {"ok"}
+    assert np.allclose(table["peak_ratio"], 2.0) and "ssim" in table  # the new column, the others still run
+    assert "peak_ratio" in {c.name for c in outcome.columns if c.headline}
+    warnings = table["metric_warnings"].iloc[0]
+    assert "metric undeclared (" in warnings and "undeclared column(s) surprise" in warnings
+    assert "nan_metric.py): ParameterError: column always_nan is NaN but was declared a number" in warnings
+    assert "malformed.py): malformed column declaration" in warnings
+    assert not {"surprise", "declared_one", "always_nan", "oops"} & set(table.columns)
 
 
 def test_the_device_reaches_methods_with_a_device_parameter(plugins, tmp_path):
@@ -396,7 +548,7 @@ def command_line(plugins, monkeypatch, tmp_path):
     """``bench.cli.main`` with the test plug-ins and a fake dataset store."""
     store = FakeStore()
     fake = types.ModuleType("bench.dataset_store")
-    fake.ensure_dataset, fake.load_problem = store.ensure_dataset, store.load_problem
+    fake.ensure_dataset, fake.load_case = store.ensure_dataset, store.load_case
     monkeypatch.setitem(sys.modules, "bench.dataset_store", fake)
     monkeypatch.setattr(plugin_registry, "default_registry", lambda: plugins)
 
@@ -412,14 +564,14 @@ def command_line(plugins, monkeypatch, tmp_path):
     (["--set", "exact.gain=abc"], "parameter 'exact.gain' must be float, not 'abc'"),
     (["--set", "exact.gain=-1"], "exact: gain must be positive"),
     (["--set", "exact.iterations=2.5"], "must be int"),
-    (["--set", "nosuch.x=1"], "no plug-in named 'nosuch'; known: broken, exact, fwhm"),
+    (["--set", "nosuch.x=1"], "no plug-in named 'nosuch'; known: baditerate, beamlet_mask, broken"),
     (["--set", "exact=1"], "--set takes plugin.key=value"),
     (["--set", "exact.gain"], "--set takes key=value"),
     (["--set", "noisy.x=1"], "method 'noisy' is not in this run"),
     (["--set", "problem.binning=3"], "problem.binning must be 1, 2, 4 or 8"),
     (["--set", "problem.views=1"], "unknown parameter 'views' of problem"),
     (["--set", "ssim.normalisation=zscore"], "unknown normalisation 'zscore'"),
-    (["--methods", "nosuch"], "unknown method 'nosuch'; available: broken, exact,"),
+    (["--methods", "nosuch"], "unknown method 'nosuch'; available: baditerate, broken, cheat,"),
     (["--views", "9,x"], "cannot read view list"),
 ])
 def test_bad_arguments_exit_2_with_one_line(command_line, capsys, args, message):

@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from bench import cli, sweep
+from bench import cli, jobs, sweep
 from bench.study import StudyError, load_study
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -101,7 +101,7 @@ def test_unknown_parameter_in_study_is_a_usage_error(tmp_path, capsys):
 
 def test_local_sweep_runs_resumes_and_prints_the_table(tmp_path, capsys, monkeypatch):
     path = _study(tmp_path)
-    assert sweep.cli_sweep(_args(path, tmp_path)) == 0
+    assert sweep.cli_sweep(_args(path, tmp_path))[0] == 0
     out = capsys.readouterr().out
     assert "4 job(s) computed" in out and "tiny 2 x 2" in out
     rows = _rows(tmp_path)
@@ -111,28 +111,29 @@ def test_local_sweep_runs_resumes_and_prints_the_table(tmp_path, capsys, monkeyp
     assert set(rows["views"]) == {"9,10,11,14,15"} and set(rows["binning"]) == {8}
 
     calls = []
-    monkeypatch.setattr(sweep, "execute", lambda spec: calls.append(spec) or spec.job_key)
-    assert sweep.cli_sweep(_args(path, tmp_path)) == 0
+    monkeypatch.setattr(jobs, "store_job", lambda *args, **kwargs: calls.append(args))
+    assert sweep.cli_sweep(_args(path, tmp_path))[0] == 0
     assert calls == [] and "0 job(s) computed, 4 already stored" in capsys.readouterr().out
 
 
 def test_interrupted_sweep_recomputes_nothing_stored(tmp_path, monkeypatch):
     path = _study(tmp_path)
-    real = sweep.execute
+    real = jobs.store_job
     done = []
 
-    def flaky(spec):
+    def flaky(store, plan, job, *args, **kwargs):
         if len(done) == 2:
             raise KeyboardInterrupt
-        done.append(real(spec))
-        return done[-1]
+        real(store, plan, job, *args, **kwargs)
+        done.append(job.key)
 
-    monkeypatch.setattr(sweep, "execute", flaky)
+    monkeypatch.setattr(jobs, "store_job", flaky)
     with pytest.raises(KeyboardInterrupt):
         sweep.cli_sweep(_args(path, tmp_path))
     again = []
-    monkeypatch.setattr(sweep, "execute", lambda spec: again.append(spec.job_key) or real(spec))
-    assert sweep.cli_sweep(_args(path, tmp_path)) == 0
+    monkeypatch.setattr(jobs, "store_job", lambda store, plan, job, *a, **k: again.append(job.key) or real(
+        store, plan, job, *a, **k))
+    assert sweep.cli_sweep(_args(path, tmp_path))[0] == 0
     assert len(again) == 2 and not set(again) & set(done)
 
 
@@ -142,8 +143,8 @@ def test_ray_executor_gives_the_same_rows_as_local(tmp_path):
     local_dir, ray_dir = tmp_path / "local", tmp_path / "ray"
     for folder in (local_dir, ray_dir):
         folder.mkdir()
-    assert sweep.cli_sweep(_args(path, local_dir, data=tmp_path / "data")) == 0
-    assert sweep.cli_sweep(_args(path, ray_dir, data=tmp_path / "data", executor="ray", workers=2)) == 0
+    assert sweep.cli_sweep(_args(path, local_dir, data=tmp_path / "data"))[0] == 0
+    assert sweep.cli_sweep(_args(path, ray_dir, data=tmp_path / "data", executor="ray", workers=2))[0] == 0
     columns = ["method", "study_labels", "instant", "ssim", "psnr_db", "nrmse", "iterations", "job_key"]
     local, remote = _rows(local_dir)[columns], _rows(ray_dir)[columns]
     pd.testing.assert_frame_equal(local, remote, check_exact=False, rtol=1e-6)

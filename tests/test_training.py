@@ -31,7 +31,7 @@ def beamlets_field(shift_um: float):
     return field
 
 
-def tiny_problem(views=(2, 8, 12), bounds=None) -> Problem:
+def tiny_case(views=(2, 8, 12), bounds=None) -> tuple[Problem, np.ndarray]:
     """Views 2, 8, 12 (a triangle around the centre), binning 8, 2 instants, images by ray integration."""
     geometry = FIMicGeometry.default().binned(8).subset(views)
     grid = EvalGrid((32, 32, 32)) if bounds is None else EvalGrid((32, 32, 32), bounds)
@@ -50,13 +50,18 @@ def tiny_problem(views=(2, 8, 12), bounds=None) -> Problem:
                        torch.zeros(len(pixels), dtype=torch.float64), samples=256)
         images.append(image.reshape(len(views), n, n).numpy())
         truth.append(field(points, None).reshape(grid.shape).numpy())
-    return Problem("tiny", geometry, np.stack(images).astype(np.float32), times, grid,
-                   np.stack(truth).astype(np.float32))
+    return (Problem("tiny", geometry, np.stack(images).astype(np.float32), times, grid),
+            np.stack(truth).astype(np.float32))
 
 
 @pytest.fixture(scope="module")
-def problem() -> Problem:
-    return tiny_problem()
+def case() -> tuple[Problem, np.ndarray]:
+    return tiny_case()
+
+
+@pytest.fixture(scope="module")
+def problem(case) -> Problem:
+    return case[0]
 
 
 @pytest.fixture(scope="module")
@@ -71,12 +76,15 @@ def _fit_error(volume: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean((gain * volume - truth) ** 2)))
 
 
-def test_hash_training_cuts_loss_and_beats_a_constant(problem, methods):
+def test_hash_training_cuts_loss_and_beats_a_constant(case, methods):
+    problem, truth = case
     # A constant learning rate: the field uses the time input to tell the instants apart after about
     # 150–300 iterations, until then it fits their average (measured on this problem).
     params = methods["hash"].make_params("paper", {**TINY, "iterations": 300, "lr_decay": 1.0})
     method = methods["hash"](params)
-    recon = method.reconstruct(problem, progress=lambda i, n: None)
+    iterates = []
+    recon = method.reconstruct(problem, progress=lambda i, n: None,
+                               monitor=lambda i, volumes: iterates.append((i, volumes())))
     history = recon.history
     assert recon.volumes.shape == (2, 32, 32, 32) and recon.volumes.dtype == np.float32
     assert recon.iterations == 300 and recon.info["failed"] is False and recon.info["stopped"] == "completed"
@@ -85,14 +93,15 @@ def test_hash_training_cuts_loss_and_beats_a_constant(problem, methods):
     first = history[history.iteration == 1]["loss"].mean()
     last = history[history.iteration > 280]["loss"].mean()
     assert last < first / 30
-    truth = problem.ground_truth
     for instant in (0, 1):
         constant = float(np.sqrt(np.mean((truth[instant] - truth[instant].mean()) ** 2)))
         assert _fit_error(recon.volumes[instant], truth[instant]) < 0.5 * constant
     evaluated = history.dropna(subset=["proj_ssim"])
     assert sorted(set(evaluated.iteration)) == [50, 100, 150, 200, 250, 300]
     assert evaluated[evaluated.iteration == 300]["proj_ssim"].min() > 0.9
-    assert evaluated[["ssim", "nrmse"]].notna().all().all()
+    # The same iterates went to the engine's monitor, the last one being the returned volumes.
+    assert [i for i, _ in iterates] == [50, 100, 150, 200, 250, 300]
+    np.testing.assert_array_equal(iterates[-1][1], recon.volumes)
     # The two instants differ as the truth does: the beamlets moved by +60 µm along x.
     x = problem.eval_grid.axis_um("x")
     window = (x > -400) & (x < -50)  # around the left beamlet, at −250 then −190 µm
@@ -182,11 +191,11 @@ def test_rays_outside_the_box_are_skipped_and_a_box_no_ray_crosses_fails(methods
     cls = methods["hash"]
     params = cls.make_params("paper", {**TINY, "iterations": 2})
     narrow = ((-300.0, 300.0), (-300.0, 300.0), (-900.0, 900.0))
-    recon = cls(params).reconstruct(tiny_problem(bounds=narrow), progress=lambda i, n: None)
+    recon = cls(params).reconstruct(tiny_case(bounds=narrow)[0], progress=lambda i, n: None)
     assert recon.info["rays_outside_box"] > 0
     far_away = ((5000.0, 6000.0), (5000.0, 6000.0), (-900.0, 900.0))
     with pytest.raises(DatasetError, match="no pixel ray"):
-        cls(params).reconstruct(tiny_problem(bounds=far_away), progress=lambda i, n: None)
+        cls(params).reconstruct(tiny_case(bounds=far_away)[0], progress=lambda i, n: None)
 
 
 def test_cuda_without_cuda_is_a_parameter_error(methods):

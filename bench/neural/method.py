@@ -10,7 +10,7 @@ from torch import nn
 from bench.errors import ParameterError
 from bench.neural.field import seeded_field
 from bench.neural.train import TrainingParams, train_field
-from bench.plugins import Method
+from bench.plugins import Method, MonitorCallback
 from bench.problem import Problem, Reconstruction
 
 
@@ -35,10 +35,11 @@ class NeuralMethod(Method):
         raise NotImplementedError
 
     def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
-                    stop_after: int | None = None) -> Reconstruction:
+                    monitor: MonitorCallback | None = None, stop_after: int | None = None) -> Reconstruction:
         """Train one field on every instant of ``problem`` (see :func:`bench.neural.train.train_field`)."""
         p = self.params
         make_encoding, implementation = self.encoding()
         field = seeded_field(make_encoding, p.depth, p.width, problem.eval_grid.bounds_um, p.seed)
         return train_field(problem, field, p, method=self.name, implementation=implementation,
-                           stop_after=stop_after, progress=progress, show_progress=progress is None)
+                           stop_after=stop_after, progress=progress, monitor=monitor,
+                           show_progress=progress is None)

@@ -16,10 +16,11 @@ mean training pixel (:meth:`NeuralField.set_output_level`).
 
 A regular lattice of pixels (every ``stride``-th pixel along both axes of
 every EI, at most 32 × 32 per EI) is held out of training; its rendered
-sub-images give the projection SSIM and NRMSE of the history, every
-``eval_every`` iterations, with the volume SSIM/NRMSE on an eval grid
-subsampled to at most 64³ when ground truth exists. ``wall_s`` counts
-training time only (evaluation excluded; its total is ``info["eval_s"]``).
+sub-images give the projection SSIM and NRMSE of the history every
+``eval_every`` iterations; at the same cadence the field evaluated on the
+whole eval grid goes to the engine's monitor, which scores it (the method
+never sees the truth). ``wall_s`` counts training time only (evaluation
+excluded; its total is ``info["eval_s"]``).
 
 With a checkpoint folder the state (model, optimiser, scheduler, sampling RNG,
 iteration, history, elapsed time) is saved atomically at every evaluation
@@ -54,10 +55,8 @@ from bench.neural.field import NeuralField
 from bench.neural.rays import RayTable
 from bench.neural.render import render
 from bench.problem import EvalGrid, Problem, Reconstruction
-from bench.quality import history_scores
 
 HOLDOUT_MAX_SIDE = 32  # held-out sub-image side per EI, px
-METRIC_GRID_MAX_SIDE = 64  # side of the subsampled eval grid used for in-training volume metrics
 RENDER_CHUNK_RAYS = 4096
 GRID_CHUNK_POINTS = 1 << 18
 # Adam as in instant-NGP (Müller et al. 2022): β₂ = 0.99, ε = 1e-15; the same for every encoding.
@@ -254,11 +253,6 @@ def evaluate_grid(
     return torch.cat(out).numpy()
 
 
-def metric_stride(shape: tuple[int, int, int]) -> tuple[int, int, int]:
-    """Subsampling per axis that brings the eval grid to at most 64 voxels a side."""
-    return tuple(max(1, math.ceil(n / METRIC_GRID_MAX_SIDE)) for n in shape)
-
-
 # ----------------------------------------------------------------- one step
 def make_optimizer(field: nn.Module, learning_rate: float) -> torch.optim.Adam:
     """Adam over every parameter of the field (β = (0.9, 0.99), ε = 1e-15 as in instant-NGP).
@@ -306,8 +300,7 @@ def fingerprint(method: str, params: Any, problem: Problem, implementation: str)
     geometry = problem.geometry
     h.update(json.dumps([geometry.view_numbers, geometry.px_per_um, geometry.binning,
                          [dataclasses.astuple(v) for v in geometry.used_views],
-                         problem.eval_grid.bounds_um, problem.eval_grid.shape,
-                         problem.ground_truth is not None]).encode())
+                         problem.eval_grid.bounds_um, problem.eval_grid.shape]).encode())
     return h.hexdigest()[:16]
 
 
@@ -332,13 +325,15 @@ def train_field(
     implementation: str,
     stop_after: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    monitor: Callable[[int, Any], None] | None = None,
     show_progress: bool = True,
 ) -> Reconstruction:
     """Train ``field`` on ``problem`` and return its volumes on the eval grid.
 
     ``stop_after`` ends this call after that many iterations (with a
     checkpoint), as an interrupted job would; ``progress(iteration, total)``
-    is called after every iteration. Raises :class:`TrainingDiverged` on a
+    is called after every iteration and ``monitor(iteration, volumes)`` at
+    every evaluation. Raises :class:`TrainingDiverged` on a
     non-finite loss and :class:`ParameterError` when ``time_budget_s`` is too
     short for a single iteration.
     """
@@ -351,9 +346,6 @@ def train_field(
     generator = torch.Generator().manual_seed(params.seed + 1)
     rows: list[dict[str, float]] = []
     iteration, train_s = 0, 0.0
-    truth = problem.ground_truth
-    stride = metric_stride(problem.eval_grid.shape)
-    truth_small = None if truth is None else truth[:, ::stride[0], ::stride[1], ::stride[2]]
 
     checkpoint = None
     resumed_from = None
@@ -382,13 +374,16 @@ def train_field(
         field.eval()
         projection = holdout_metrics(field, data, params.samples)
         for instant, values in enumerate(projection):
-            row = rows[-data.n_instants + instant]
-            row.update(values)
-            if truth_small is not None:
-                small = evaluate_grid(field, problem.eval_grid, float(data.times[instant]), device, stride)
-                row.update(history_scores(small, truth_small[instant]))
+            rows[-data.n_instants + instant].update(values)
+        if monitor is not None:
+            monitor(iteration, volumes_now)
         field.train()
         eval_s += time.perf_counter() - start
+
+    def volumes_now() -> np.ndarray:
+        return np.stack([
+            evaluate_grid(field, problem.eval_grid, float(t), device) for t in data.times.tolist()
+        ]).astype(np.float32) * np.float32(data.image_scale)
 
     instants_index = torch.arange(data.n_instants, device=device)
     calls = 0
@@ -442,9 +437,7 @@ def train_field(
         save()
 
     start = time.perf_counter()
-    volumes = np.stack([
-        evaluate_grid(field, problem.eval_grid, float(t), device) for t in data.times.tolist()
-    ]).astype(np.float32) * np.float32(data.image_scale)
+    volumes = volumes_now()
     eval_s += time.perf_counter() - start
     info = _info(data, params, implementation, checkpoint, resumed_from, field)
     info.update({"stopped": stopped, "train_s": train_s, "eval_s": eval_s,
@@ -454,7 +447,7 @@ def train_field(
 
 
 def _history(rows: list[dict[str, float]]) -> pd.DataFrame:
-    columns = ["instant", "iteration", "wall_s", "loss", "lr", "proj_ssim", "proj_nrmse", "ssim", "nrmse"]
+    columns = ["instant", "iteration", "wall_s", "loss", "lr", "proj_ssim", "proj_nrmse"]
     frame = pd.DataFrame(rows, columns=columns)
     return frame.astype({"instant": "int64", "iteration": "int64"})
 

@@ -1,0 +1,356 @@
+"""One job loop for ``bench run`` and ``bench sweep``: reconstruct, score, store; locally or on Ray.
+
+A job is one (method, dataset) pair of a :class:`bench.runner.Plan`. Its
+method receives the :class:`bench.problem.Problem` only; the
+:class:`bench.evaluation.Evaluator` holds the truth and scores every iterate
+the method reports and the final volumes. :func:`execute_jobs` runs pending
+jobs in this process (``workers = 1``), in a process pool, or as Ray tasks;
+each worker re-resolves its job from plain data (:class:`JobSpec`) and
+refuses to run when the code there resolves it to another key.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import json
+import os
+import socket
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from bench.errors import BenchError
+from bench.evaluation import Evaluator, Monitor, check_volumes
+from bench.params import params_dict
+from bench.problem import Problem, Reconstruction
+from bench.profiles import PROFILE_NORMALISATION, beamlet_profiles
+from bench.resources import ResourceMeter, git_commit, machine
+from bench.results import ResultStore, now_iso
+from bench.truth import Truth
+
+if TYPE_CHECKING:
+    from bench.runner import Job, Plan
+
+LoadCase = Callable[..., tuple[Problem, Truth]]
+
+
+@dataclass
+class JobResult:
+    """What one job produced: job-level columns, values per instant, tables, the declared columns."""
+
+    columns: dict[str, Any]
+    values: list[dict[str, float]]
+    recon: Reconstruction | None
+    trace: str
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+    declared: list[dict[str, Any]] = field(default_factory=list)
+
+
+@contextmanager
+def _method_bar(label: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
+    """A tqdm bar driven by a method's ``progress(done, total)`` callback."""
+    bar = tqdm(desc=label, leave=False, disable=not enabled, unit="it", dynamic_ncols=True)
+
+    def update(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        yield update
+    finally:
+        bar.close()
+
+
+def metric_instances(plan: "Plan") -> list[Any]:
+    """One instance of every metric of the plan, with its resolved parameters."""
+    return [choice.cls(choice.params) for choice in plan.metrics]
+
+
+def _normalisation(metrics: list[Any]) -> str:
+    """The normalisation of every metric, or ``name:method`` pairs when they differ."""
+    used = {m.name: getattr(m.params, "normalisation", None) for m in metrics}
+    used = {name: method for name, method in used.items() if method is not None}
+    if len(set(used.values())) <= 1:
+        return next(iter(used.values()), "")
+    return ",".join(f"{name}:{method}" for name, method in sorted(used.items()))
+
+
+def _profiles(volumes: np.ndarray, problem: Problem, truth: Truth, evaluator: Evaluator) -> pd.DataFrame:
+    """The x-profiles through the central beamlet of every instant (report figures)."""
+    from bench.evaluation import Scoring
+
+    scoring = Scoring(problem, truth, volumes)
+    tables = []
+    for instant in range(problem.n_instants):
+        v, t = scoring.normalised(instant, PROFILE_NORMALISATION)
+        table = beamlet_profiles(v, t if truth.volumes is not None else None, truth, problem.eval_grid, instant)
+        tables.append(table.assign(instant=instant, normalisation=PROFILE_NORMALISATION))
+    return pd.concat(tables, ignore_index=True)
+
+
+def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, progress: bool = True) -> JobResult:
+    """Reconstruct and score one job.
+
+    A method that raises (an iterate of the wrong shape included), or returns
+    volumes of the wrong shape or with NaN/inf, gives status ``failed``
+    (``recon`` None, the error in ``columns["error"]``, the traceback in
+    ``trace``); KeyboardInterrupt passes through. Wall and CPU time exclude
+    the engine's scoring of iterates.
+    """
+    evaluator = Evaluator(metrics, problem, truth)
+    monitor = Monitor(evaluator)
+    recon: Reconstruction | None = None
+    error = trace = ""
+    values: list[dict[str, float]] = [{} for _ in range(problem.n_instants)]
+    tables: dict[str, pd.DataFrame] = {}
+    with ResourceMeter(job.device) as meter, _method_bar(f"{job.method.name} on {job.dataset.name}", progress) as bar:
+        try:
+            recon = job.method.cls(job.method.params).reconstruct(problem, progress=bar, monitor=monitor)
+            if not isinstance(recon, Reconstruction):
+                raise ValueError(f"reconstruct() returned {type(recon).__name__}, not a bench.problem.Reconstruction")
+            check_volumes(recon.volumes, problem)
+        except Exception as exc:
+            error, trace = f"{type(exc).__name__}: {exc}", traceback.format_exc()
+        wall_s, cpu_s = monitor.elapsed()
+    ok = not error
+    if ok:
+        scores = monitor.final(recon.iterations, recon.volumes)
+        values = scores.per_instant
+        tables = {**scores.tables, "history": monitor.history(recon.history),
+                  "profiles": _profiles(recon.volumes, problem, truth, evaluator)}
+    device = str(recon.device) if ok else job.device
+    columns = {
+        "status": "ok" if ok else "failed",
+        "error": error,
+        "wall_s": wall_s,
+        "cpu_s": cpu_s,
+        "scoring_s": monitor.scoring_wall_s,
+        "peak_mem_mb": meter.peak_mem_mb,
+        "peak_gpu_mem_mb": meter.peak_gpu_mem_mb,
+        "iterations": int(recon.iterations) if ok else 0,
+        "threads": meter.threads,
+        "device": device,
+        "baseline": bool(getattr(job.method.cls, "baseline", False)),
+        "metric_warnings": "\n".join(evaluator.warnings),
+        "git_commit": git_commit(),
+        "machine": machine(device),
+        "timestamp": now_iso(),
+    }
+    declared = [c.to_dict() for c in evaluator.columns]
+    return JobResult(columns, values, recon if ok else None, trace, tables, declared)
+
+
+def store_job(store: ResultStore, plan: "Plan", job: "Job", problem: Problem, truth: Truth, dataset_path: Path,
+              metrics: list[Any], progress: bool, extra: Mapping[str, Any] | None = None) -> JobResult:
+    """Run one job, write its artifacts and then its rows (``extra`` columns added to each row)."""
+    result = run_job(job, problem, truth, metrics, progress=progress)
+    for warning in result.columns["metric_warnings"].splitlines():
+        tqdm.write(f"warning: {job.method.name} on {job.dataset.name}: {warning}")
+    store.write_artifacts(
+        job.key,
+        volumes=result.recon.volumes if result.recon is not None else None,
+        truth=truth.volumes,
+        grid=problem.eval_grid,
+        times_s=problem.times_s,
+        tables=result.tables,
+        columns=result.declared,
+        error=result.trace,
+    )
+    shared = {
+        "run_id": plan.run_id,
+        "job_key": job.key,
+        "method": job.method.name,
+        "params": job.method.params_json,
+        "dataset": job.dataset.name,
+        "dataset_params": job.dataset.params_json,
+        "dataset_key": job.dataset.key,
+        "dataset_path": str(dataset_path),
+        "profile": plan.profile,
+        "views": ",".join(map(str, plan.views)) if plan.views is not None else "all",
+        "binning": plan.binning,
+        "normalisation": _normalisation(metrics),
+        "metric_params": json.dumps({m.name: params_dict(m.params) for m in metrics}, sort_keys=True),
+        **(extra or {}),
+    }
+    rows = [
+        {**shared, "instant": i, "t_s": float(problem.times_s[i]), **result.values[i], **result.columns}
+        for i in range(problem.n_instants)
+    ]
+    store.write_job(job.key, rows)
+    return result
+
+
+# --------------------------------------------------------------------- executors
+@dataclass(frozen=True)
+class Pending:
+    """A job still to run: its plan (for the run-level columns), the job, extra row columns."""
+
+    plan: "Plan"
+    job: "Job"
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def assignments(self) -> tuple[str, ...]:
+        """The ``--set`` lines that re-create this job's plan on a worker."""
+        plan, job = self.plan, self.job
+        lines = [f"{c.name}.{k}={v}" for c in (job.method, job.dataset, *plan.metrics) for k, v in c.overrides.items()]
+        return tuple(sorted([*lines, f"problem.binning={plan.binning}"]))
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """Everything one job needs on another process or machine; plain data."""
+
+    method: str
+    dataset: str
+    assignments: tuple[str, ...]
+    views: tuple[int, ...] | None
+    profile: str
+    device: str
+    run_dir: str
+    dataset_path: str
+    job_key: str
+    extra: dict[str, Any]
+
+
+@functools.lru_cache(maxsize=2)
+def _cached_case(path: str, views: tuple[int, ...] | None, binning: int) -> tuple[Problem, Truth]:
+    from bench.dataset_store import load_case
+
+    return load_case(Path(path), views=views, binning=binning)
+
+
+def execute(spec: JobSpec) -> str:
+    """Run one job from its spec in whatever process this is; return its job key."""
+    from bench import registry as plugin_registry
+    from bench.runner import make_plan
+
+    plan = make_plan(plugin_registry.default_registry(), methods=spec.method, datasets=spec.dataset,
+                     profile=spec.profile, assignments=list(spec.assignments), views=spec.views, device=spec.device)
+    job = plan.jobs()[0]
+    if job.key != spec.job_key:
+        raise BenchError(f"job {spec.job_key} resolves to {job.key} on this worker: the code or plug-ins differ")
+    problem, truth = _cached_case(spec.dataset_path, plan.views, plan.binning)
+    store_job(ResultStore(Path(spec.run_dir)), plan, job, problem, truth, Path(spec.dataset_path),
+              metric_instances(plan), progress=False, extra=spec.extra)
+    return job.key
+
+
+def _limit_threads(threads: int) -> None:
+    """Share the cores between pool workers (torch and numba)."""
+    import numba
+    import torch
+
+    torch.set_num_threads(threads)
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast (Ray itself retries for minutes) when ``host:port`` does not accept connections."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s):
+            pass
+    except (OSError, ValueError) as exc:
+        raise BenchError(f"cannot reach a Ray cluster at {address}: {exc}; check --address (host:port of "
+                         "the head node) or drop it to start a local one") from None
+
+
+def _run_pool(specs: list[JobSpec], workers: int, on_done: Callable[[str], None]) -> None:
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with ProcessPoolExecutor(max_workers=workers, initializer=_limit_threads, initargs=(threads,)) as pool:
+        futures = [pool.submit(execute, spec) for spec in specs]
+        for future in as_completed(futures):
+            on_done(future.result())
+
+
+def _run_ray(specs: list[JobSpec], *, address: str | None, cpus_per_job: float, workers: int,
+             on_done: Callable[[str], None]) -> None:
+    """Run the jobs as Ray tasks; a CUDA job also asks for one GPU."""
+    try:
+        import ray
+    except ImportError:
+        raise BenchError("the ray executor needs Ray: pip install '.[ray]'") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address and address != "auto":
+            _check_reachable(address)
+        try:
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=max(workers, 1) * cpus_per_job, include_dashboard=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise BenchError(f"cannot reach a Ray cluster at {address or 'a new local instance'}: {exc}; "
+                             "check --address (host:port of the head node) or drop it to start a local one") from None
+    try:
+        task = ray.remote(execute)
+        pending = [task.options(num_cpus=cpus_per_job, num_gpus=1 if spec.device.startswith("cuda") else 0)
+                   .remote(spec) for spec in specs]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            on_done(ray.get(done[0]))
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def execute_jobs(
+    store: ResultStore,
+    pending: list[Pending],
+    *,
+    data_root: Path,
+    executor: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    cpus_per_job: float = 1.0,
+    progress: bool = True,
+    ensure_dataset: Callable[..., Path] | None = None,
+    load_case: LoadCase | None = None,
+    on_done: Callable[[str], None] = lambda key: None,
+) -> None:
+    """Build each dataset once, then run every pending job (in order) and store it.
+
+    ``executor = "local"`` with one worker runs in this process and loads each
+    case once (``ensure_dataset`` and ``load_case`` default to
+    :mod:`bench.dataset_store`); more workers use a process pool; ``"ray"``
+    submits Ray tasks (a local instance, or the cluster at ``address``).
+    """
+    dataset_store = importlib.import_module("bench.dataset_store")
+    ensure_dataset = ensure_dataset or dataset_store.ensure_dataset
+    load_case = load_case or dataset_store.load_case
+    paths: dict[str, Path] = {}
+    for item in pending:
+        dataset = item.job.dataset
+        if dataset.key not in paths:
+            paths[dataset.key] = Path(ensure_dataset(dataset.name, root=Path(data_root),
+                                                     overrides=dict(dataset.overrides),
+                                                     profile=item.plan.profile, progress=progress))
+    if executor == "local" and workers <= 1:
+        cases: dict[tuple, tuple[Problem, Truth]] = {}
+        for item in pending:
+            plan, job = item.plan, item.job
+            path = paths[job.dataset.key]
+            key = (str(path), plan.views, plan.binning)
+            if key not in cases:
+                cases.clear()
+                cases[key] = load_case(path, views=plan.views, binning=plan.binning)
+            problem, truth = cases[key]
+            store_job(store, plan, job, problem, truth, path, metric_instances(plan), progress, item.extra)
+            on_done(job.key)
+        return
+    specs = [JobSpec(item.job.method.name, item.job.dataset.name, item.assignments(), item.plan.views,
+                     item.plan.profile, item.job.device, str(store.run_dir), str(paths[item.job.dataset.key]),
+                     item.job.key, dict(item.extra)) for item in pending]
+    if executor == "ray":
+        _run_ray(specs, address=address, cpus_per_job=cpus_per_job, workers=workers, on_done=on_done)
+    else:
+        _run_pool(specs, workers, on_done)

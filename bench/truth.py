@@ -1,0 +1,56 @@
+"""What only the engine sees: the ground truth of a dataset (DESIGN.md §1, evaluation principles).
+
+A method receives a :class:`bench.problem.Problem` (images, calibration, eval
+grid, times); the runner keeps the :class:`Truth` apart and hands it to the
+metrics alone, so no method can score itself or fit the answer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage
+
+from bench.problem import Beamlet, EvalGrid
+
+# Beamlet mask: truth above this fraction of its maximum, dilated by half a FWHM.
+MASK_LEVEL = 0.10
+
+
+@dataclass
+class Truth:
+    """Ground truth of one dataset on its eval grid.
+
+    ``volumes`` is (n_instants, nz, ny, nx) or None (a real recording);
+    ``beamlets`` are the tagged lines at t₀; ``displacement_um(points (N, 3)
+    µm) -> (N, 3) µm`` moves points at t₀ to t₁ through the dataset's own flow,
+    when known.
+    """
+
+    volumes: np.ndarray | None
+    beamlets: tuple[Beamlet, ...] = ()
+    displacement_um: Callable[[np.ndarray], np.ndarray] | None = None
+    z_range_um: tuple[float, float] | None = None
+    """z extent of the beamlets at t₀, µm (None: through the whole volume)."""
+    _masks: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
+
+    @property
+    def fwhm_um(self) -> float:
+        """Mean nominal beamlet FWHM, µm (NaN without beamlets)."""
+        return float(np.mean([b.fwhm_um for b in self.beamlets])) if self.beamlets else float("nan")
+
+    def beamlet_mask(self, instant: int, grid: EvalGrid) -> np.ndarray:
+        """Voxels where the truth exceeds 10 % of its maximum, dilated by half a FWHM (bool, [z, y, x])."""
+        if instant not in self._masks:
+            if self.volumes is None:
+                raise ValueError("a beamlet mask needs ground-truth volumes")
+            volume = self.volumes[instant]
+            core = volume > MASK_LEVEL * float(volume.max())
+            radius = 0.5 * self.fwhm_um if self.beamlets else 0.0
+            if radius > 0 and core.any():
+                distance = ndimage.distance_transform_edt(~core, sampling=grid.spacing_um[::-1])
+                core = distance <= radius
+            self._masks[instant] = core
+        return self._masks[instant]

@@ -1,0 +1,8 @@
+"""Baseline: a constant volume carrying the measured mean intensity (bench/baselines.py)."""
+
+from bench.baselines import ConstantBase
+
+
+class Constant(ConstantBase):
+    name = "constant"
+    description = "baseline: every voxel equal, projections carrying the measured total intensity"

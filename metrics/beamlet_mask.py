@@ -1,0 +1,48 @@
+"""Quality where the beamlets are: SSIM and NRMSE inside the beamlet mask, and the ghost fraction.
+
+The mask is the truth above 10 % of its maximum, dilated by half a FWHM
+(:meth:`bench.truth.Truth.beamlet_mask`); the beamlets fill about 2 % of the
+volume, so whole-volume figures mostly score the empty background, where a
+one-view z-smear is already right. The ghost fraction is the share of the
+reconstructed (non-negative) intensity that lies outside the mask: smearing
+along z and streaks between beamlets raise it, a perfect reconstruction
+leaves only the truth's own tails (about 0.4 % for Gaussian beamlets).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bench.columns import Column
+from bench.normalise import NormalisedMetric
+from bench.quality import nrmse, volume_ssim
+
+
+def ghost_fraction(volume: np.ndarray, mask: np.ndarray) -> float:
+    """Σ max(volume, 0) outside ``mask`` over Σ max(volume, 0); NaN for an all-zero volume."""
+    positive = np.maximum(volume.astype(np.float64), 0.0)
+    total = float(positive.sum())
+    return float(positive[~mask].sum()) / total if total > 0 else math.nan
+
+
+class BeamletMask(NormalisedMetric):
+    """SSIM (mean of the SSIM map) and NRMSE over the beamlet mask; ghost fraction of the raw volume."""
+
+    name = "beamlet_mask"
+    description = "SSIM and NRMSE inside the beamlet mask (truth > 10 % max, dilated FWHM/2); ghost fraction outside"
+    outputs = (
+        Column("mask_ssim", "SSIM in beamlets", "", "higher", headline=True, nan_ok=True),
+        Column("mask_nrmse", "NRMSE in beamlets", "", "lower", headline=True, nan_ok=True),
+        Column("ghost_fraction", "ghost fraction", "", "lower", headline=True, nan_ok=True, digits=".3f"),
+    )
+
+    def compute(self, volume: np.ndarray, scoring, instant: int) -> dict[str, float]:
+        mask = scoring.mask(instant)
+        v, t = scoring.normalised(instant, self.params.normalisation)
+        return {
+            "mask_ssim": volume_ssim(v, t, mask=mask),
+            "mask_nrmse": nrmse(v, t, mask=mask) if mask.any() else math.nan,
+            "ghost_fraction": ghost_fraction(volume, mask),
+        }
