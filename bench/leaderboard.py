@@ -37,7 +37,8 @@ class Leaderboard:
         return str(values.idxmax() if column.better == "higher" else values.idxmin())
 
     def below_floor(self, dataset: str, method: str) -> list[Column]:
-        """Headline columns on which a real ``method`` does not beat every baseline of ``dataset``."""
+        """Headline columns on which a real ``method`` is worse than the best baseline of ``dataset``
+        (a tie, e.g. no rejected slice for either, is not flagged)."""
         rows = self.frame[self.frame["dataset"] == dataset]
         floor = rows[rows["baseline"]]
         mine = rows[rows["method"] == method]
@@ -52,7 +53,7 @@ class Leaderboard:
             if not len(baselines) or value is None or (isinstance(value, float) and math.isnan(value)):
                 continue
             best_floor = baselines.max() if column.better == "higher" else baselines.min()
-            if not column.is_better(float(value), float(best_floor)):
+            if column.is_better(float(best_floor), float(value)):
                 flagged.append(column)
         return flagged
 
@@ -107,7 +108,7 @@ def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...]) -> str:
         lines.append(cells)
     widths = [max(len(str(x)) for x in col) for col in zip(headers, *lines)]
     text = "\n".join("  ".join(str(x).ljust(w) for x, w in zip(cells, widths)) for cells in [headers, *lines])
-    text += ("\n* best real method of the dataset; ! not better than the best baseline (the floor); "
+    text += ("\n* best real method of the dataset; ! worse than the best baseline (the floor); "
              "per-instant columns at the worst instant")
     failed = table[table["status"] != "ok"].drop_duplicates("job_key")
     for row in failed.itertuples():

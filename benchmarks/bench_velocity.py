@@ -4,15 +4,15 @@ from __future__ import annotations
 
 from bench.velocity import beamlet_displacements
 
-from benchmarks import poiseuille_problem
+from benchmarks import poiseuille_case
 
 
 class BeamletDisplacements:
-    """Six beamlets, 64 slices each, between t = 0 and 0.1 s of the Poiseuille ground truth."""
+    """Six beamlets, 64 slices each (coarse and fine pass), between t = 0 and 0.1 s of the Poiseuille ground truth."""
 
     def setup(self) -> None:
-        self.problem = poiseuille_problem(binning=8, grid=64)
+        self.problem, self.truth = poiseuille_case(binning=8, grid=64)
 
     def time_beamlet_displacements(self) -> None:
-        p = self.problem
-        beamlet_displacements(p.ground_truth[0], p.ground_truth[1], p.eval_grid, p.beamlets, p.dt_s)
+        p, t = self.problem, self.truth
+        beamlet_displacements(t.volumes[0], t.volumes[1], p.eval_grid, t.beamlets, p.dt_s, truth_t0=t.volumes[0])

@@ -49,7 +49,8 @@ class Velocity(Metric):
             if stack is None:
                 continue
             table = beamlet_displacements(stack[0], stack[1], problem.eval_grid, truth.beamlets, problem.dt_s,
-                                          self.params, truth.displacement_um)
+                                          self.params, truth.displacement_um,
+                                          truth_t0=None if truth.volumes is None else truth.volumes[0])
             prefix = "" if source == "recon" else "truth_"
             values.update({prefix + k: v for k, v in velocity_errors(table).items()})
             tables.append(table.assign(source=source))
