@@ -29,6 +29,7 @@ from bench.columns import ENGINE_COLUMNS, Column, as_columns
 from bench.errors import ParameterError
 from bench.normalise import normalise_pair
 from bench.problem import Problem
+from bench.quality import SSIM_SIGMA, ssim_map
 from bench.truth import Truth
 
 Volumes = np.ndarray | Callable[[], np.ndarray]
@@ -66,6 +67,7 @@ class Scoring:
     truth: Truth
     volumes: np.ndarray
     _pairs: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
+    _maps: dict[tuple[int, str, float], np.ndarray | None] = field(default_factory=dict, repr=False)
 
     @property
     def grid(self):
@@ -78,6 +80,13 @@ class Scoring:
             truth = self.truth.volumes[instant] if self.truth.volumes is not None else self.volumes[instant]
             self._pairs[key] = normalise_pair(self.volumes[instant], truth, method)
         return self._pairs[key]
+
+    def ssim_map(self, instant: int, method: str, sigma: float = SSIM_SIGMA) -> np.ndarray | None:
+        """:func:`bench.quality.ssim_map` of the normalised pair, computed once per scoring."""
+        key = (instant, method, sigma)
+        if key not in self._maps:
+            self._maps[key] = ssim_map(*self.normalised(instant, method), sigma=sigma)
+        return self._maps[key]
 
     def mask(self, instant: int) -> np.ndarray:
         """The truth's beamlet mask of ``instant`` (:meth:`Truth.beamlet_mask`)."""

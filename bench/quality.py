@@ -20,14 +20,31 @@ def ssim_min_side(sigma: float = SSIM_SIGMA) -> int:
     return 2 * int(3.5 * sigma + 0.5) + 1
 
 
+def ssim_map(v: np.ndarray, t: np.ndarray, *, sigma: float = SSIM_SIGMA) -> np.ndarray | None:
+    """The local SSIM of normalised volumes ``v`` against ``t`` (data range 1) at every voxel; None when
+    the volume is smaller than a window."""
+    if min(t.shape) < ssim_min_side(sigma):
+        return None
+    _, full = structural_similarity(t, v, data_range=1.0, gaussian_weights=True, sigma=sigma,
+                                    use_sample_covariance=False, full=True)
+    return full
+
+
+def mean_ssim(full: np.ndarray | None, mask: np.ndarray | None = None, *, sigma: float = SSIM_SIGMA) -> float:
+    """SSIM from its map: the mean over the volume less a window radius at each face (as scikit-image
+    does) or over ``mask``; NaN without a map or for an empty mask."""
+    if full is None or (mask is not None and not mask.any()):
+        return math.nan
+    if mask is not None:
+        return float(full[mask].mean())
+    pad = (ssim_min_side(sigma) - 1) // 2
+    return float(full[tuple(slice(pad, n - pad) for n in full.shape)].mean(dtype=np.float64))
+
+
 def volume_ssim(v: np.ndarray, t: np.ndarray, *, sigma: float = SSIM_SIGMA, mask: np.ndarray | None = None) -> float:
     """SSIM of normalised volumes ``v`` against ``t`` (data range 1), the mean of the SSIM map over
     ``mask`` when given; NaN when the volume is smaller than a window or the mask is empty."""
-    if min(t.shape) < ssim_min_side(sigma) or (mask is not None and not mask.any()):
-        return math.nan
-    mean, full = structural_similarity(t, v, data_range=1.0, gaussian_weights=True, sigma=sigma,
-                                       use_sample_covariance=False, full=True)
-    return float(mean) if mask is None else float(full[mask].mean())
+    return mean_ssim(ssim_map(v, t, sigma=sigma), mask, sigma=sigma)
 
 
 def mse(v: np.ndarray, t: np.ndarray, mask: np.ndarray | None = None) -> float:

@@ -17,7 +17,7 @@ import numpy as np
 
 from bench.columns import Column
 from bench.normalise import NormalisedMetric
-from bench.quality import nrmse, volume_ssim
+from bench.quality import mean_ssim, nrmse
 
 
 def ghost_fraction(volume: np.ndarray, mask: np.ndarray) -> float:
@@ -42,7 +42,7 @@ class BeamletMask(NormalisedMetric):
         mask = scoring.mask(instant)
         v, t = scoring.normalised(instant, self.params.normalisation)
         return {
-            "mask_ssim": volume_ssim(v, t, mask=mask),
+            "mask_ssim": mean_ssim(scoring.ssim_map(instant, self.params.normalisation), mask),
             "mask_nrmse": nrmse(v, t, mask=mask) if mask.any() else math.nan,
             "ghost_fraction": ghost_fraction(volume, mask),
         }

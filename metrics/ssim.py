@@ -9,7 +9,7 @@ import numpy as np
 from bench.columns import Column
 from bench.errors import ParameterError
 from bench.normalise import NormalisationParams, NormalisedMetric
-from bench.quality import SSIM_SIGMA, volume_ssim
+from bench.quality import SSIM_SIGMA, mean_ssim
 
 
 @dataclass(frozen=True)
@@ -42,4 +42,5 @@ class SSIM(NormalisedMetric):
     outputs = (Column("ssim", "SSIM (volume)", "", "higher", nan_ok=True),)
 
     def compare(self, v: np.ndarray, t: np.ndarray, scoring, instant: int) -> dict[str, float]:
-        return {"ssim": volume_ssim(v, t, sigma=self.params.sigma)}
+        p = self.params
+        return {"ssim": mean_ssim(scoring.ssim_map(instant, p.normalisation, p.sigma), sigma=p.sigma)}
