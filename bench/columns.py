@@ -112,5 +112,7 @@ ENGINE_COLUMNS = (
     Column("wall_s", "wall time", "s", "lower", "job", headline=True, digits=".3g"),
     Column("cpu_s", "CPU time", "s", "lower", "job", digits=".3g"),
     Column("peak_mem_mb", "peak memory", "MB", "lower", "job", headline=True, digits=".0f"),
+    Column("peak_gpu_mem_mb", "peak GPU memory", "MB", "lower", "job", nan_ok=True, digits=".0f"),
+    Column("scoring_s", "engine scoring time (not charged)", "s", "none", "job", digits=".3g"),
     Column("iterations", "iterations", "", "none", "job", digits=".0f"),
 )

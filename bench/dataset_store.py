@@ -330,7 +330,7 @@ def load_truth(path: Path) -> Truth:
     return Truth(
         volumes=volumes,
         beamlets=tuple(Beamlet(**b) for b in meta["beamlets"]),
-        displacement_um=_true_displacement(meta),
+        flow_map=_flow_map(meta),
         z_range_um=tuple(z_range) if z_range is not None else None,
     )
 
@@ -340,20 +340,18 @@ def load_case(path: Path, *, views: tuple[int, ...] | None = None, binning: int 
     return load_problem(path, views=views, binning=binning), load_truth(path)
 
 
-def _true_displacement(meta: dict[str, Any]) -> Callable[[np.ndarray], np.ndarray] | None:
-    """Displacement (µm) from t₀ to t₁ of points at t₀, by RK4 through the dataset's own flow."""
-    if len(meta["times_s"]) < 2:
-        return None
+def _flow_map(meta: dict[str, Any]) -> Callable[[np.ndarray, int, int], np.ndarray] | None:
+    """Positions (µm) at instant j of points at instant i, by RK4 through the dataset's own flow."""
     plugin = _registry().plugins["datasets"].get(meta["dataset"])
     if plugin is None or not hasattr(plugin, "case"):
         return None
     case = plugin().case(make_params(plugin.Params, meta["params"], owner=meta["dataset"]))
-    t0, t1 = (float(t) for t in meta["times_s"][:2])
+    times = [float(t) for t in meta["times_s"]]
 
-    def displacement(points_um: np.ndarray) -> np.ndarray:
-        return advect(case.flow, points_um, t0, t1, max_step_s=case.max_step_s) - points_um
+    def carry(points_um: np.ndarray, i: int, j: int) -> np.ndarray:
+        return advect(case.flow, points_um, times[i], times[j], max_step_s=case.max_step_s)
 
-    return displacement
+    return carry
 
 
 # --------------------------------------------------------------------------- command line

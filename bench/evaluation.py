@@ -173,9 +173,13 @@ class Evaluator:
         tables: dict[str, pd.DataFrame] = {}
         for metric in list(self.metrics):
             if metric.scope == "instant":
-                found = [self._run(metric, lambda i=i: self._checked(metric, metric.compute(volumes[i], scoring, i)))
-                         for i in range(self.problem.n_instants)]
-                if metric in self.metrics:
+                found = []
+                for i in range(self.problem.n_instants):
+                    found.append(self._run(metric, lambda i=i: self._checked(metric, metric.compute(volumes[i],
+                                                                                                      scoring, i))))
+                    if metric not in self.metrics:  # skipped: no partial rows, one warning
+                        break
+                else:
                     for values, row in zip(found, per_instant):
                         row.update(values)
             else:

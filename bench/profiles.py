@@ -109,14 +109,10 @@ def profile_fwhm(x_um: np.ndarray, values: np.ndarray, beamlet: Beamlet, *, sear
 
 
 def beamlet_at(truth: Truth, beamlet: Beamlet, instant: int, z_um: float) -> Beamlet:
-    """The beamlet's centre at depth ``z_um`` and ``instant``: advected by the true flow when known.
-
-    Only t₀ → t₁ is known (``truth.displacement_um``); other instants keep
-    the nominal centre.
-    """
-    if instant != 1 or truth.displacement_um is None:
+    """The beamlet's centre at depth ``z_um`` and ``instant``: advected from t₀ by the true flow when known."""
+    if instant == 0 or truth.flow_map is None:
         return beamlet
-    d = truth.displacement_um(np.array([[beamlet.x_um, beamlet.y_um, z_um]]))[0]
+    d = truth.displacement_um(np.array([[beamlet.x_um, beamlet.y_um, z_um]]), 0, instant)[0]
     return Beamlet(beamlet.x_um + float(d[0]), beamlet.y_um + float(d[1]), beamlet.fwhm_um)
 
 

@@ -3,24 +3,33 @@
 One HTML file per results folder (:mod:`bench.results`), readable offline:
 inline CSS, no script, every figure a PNG embedded as a ``data:`` URI, a
 Content-Security-Policy that forbids any other resource, and every name,
-parameter and error text escaped. Per dataset and instant it shows
+parameter and error text escaped. The page opens with
 
-* the metric table of all jobs (best value per column in bold), the FWHM of
-  the ground truth in its own row;
-* XY slices at z = 0 µm and XZ slices at y = 250 µm, ground truth beside each
-  job, one colour scale per figure;
-* x-profiles through the central beamlet at z = −700, 0, 700 µm with the FWHM;
-* isosurfaces at 0.5, 0.65 and 0.8 of the normalised intensity;
+* the leaderboard (:mod:`bench.leaderboard`): method × dataset with the
+  headline columns, the best real method per column highlighted, the trivial
+  baselines as the floor, a real method that does not beat the floor flagged;
+* beside it wall time against the velocity error and the beamlet-mask NRMSE;
 
-and per dataset the convergence (loss or residual and in-run volume SSIM
-against iteration and wall time), the velocity profiles against the truth
-with the velocity error table; for a sweep the study table and plot; failed
-jobs with their errors; and the run's metadata. A section whose data are
-missing (no ground truth, no artifact) is replaced by a note saying why.
+then per dataset the cost table, per instant the metric table, XY slices at
+z = 0 µm and XZ slices at y = 250 µm (ground truth beside each job, one
+colour scale per figure), x-profiles through the central beamlet with the
+FWHM and isosurfaces at 0.5, 0.65 and 0.8 of the normalised intensity; the
+convergence (the method's loss or residual and the engine's scores of its
+iterates) against iteration and wall time, and the velocity profiles with
+the velocity metrics; for a sweep the study table and plots; failed jobs,
+metric warnings and the run's metadata. A section whose data are missing (no
+ground truth, no artifact) is replaced by a note saying why.
+
+Every table takes its columns, headings, number formats and best direction
+from the columns the metrics declared (``artifacts/*/columns.json``,
+:mod:`bench.columns`): per-instant tables the ``instant`` columns, velocity
+tables the ``pair`` ones, cost tables the ``job`` ones; only the figures that
+need one particular quantity name it, in :data:`FIGURE_NAMES`.
 
 Volumes come from ``artifacts/<job>/volumes.npz`` (≤ 64³) and are shown
 after the run's intensity normalisation (:mod:`bench.normalise`), so that
-[0, 1] is a common colour scale.
+[0, 1] is a common colour scale. Every method has one colour
+(:func:`bench.report_figures.method_colour`) in every figure.
 """
 
 from __future__ import annotations
@@ -38,73 +47,46 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
-from matplotlib import colormaps
 from tqdm.auto import tqdm
 
+from bench import leaderboard
 from bench import report_figures as figures
+from bench.columns import Column
 from bench.errors import BenchError
 from bench.geometry import FIMicGeometry, parse_views
 from bench.normalise import NORMALISATIONS, normalise_pair
 from bench.problem import EvalGrid
-from bench.profiles import PROFILE_NORMALISATION, PROFILE_Z_UM
-from bench.results import MANIFEST, atomic_write, read_results
-from bench.velocity import velocity_errors
+from bench.profiles import PROFILE_NORMALISATION
+from bench.results import MANIFEST, ResultStore, atomic_write, read_results
 
 REPORTS_ROOT = Path(os.environ.get("FIMIC_BENCH_REPORTS", "reports"))
 SLICE_Z_UM = 0.0  # XY slice depth
 SLICE_Y_UM = 250.0  # XZ slice position: through the upper row of beamlets
-MAX_FIGURE_JOBS = 8  # volume figures show at most this many jobs (the best by SSIM)
+MAX_FIGURE_JOBS = 8  # volume figures show at most this many jobs (the best by the first headline column)
 META_COLUMNS = ("profile", "views", "binning", "normalisation", "device", "threads", "machine", "git_commit")
+TRUTH_PREFIX = "truth_"  # a declared column truth_<name> is <name> computed on the ground truth: a table row
+SCOPE_ORDER = ("instant", "pair", "job")  # leaderboard columns: quality per instant, per pair, then cost
 
 
-# ------------------------------------------------------------------ columns
 @dataclass(frozen=True)
-class Column:
-    """A metric column of the report: result column, heading, format and which value is best."""
+class FigureNames:
+    """The only result names this module knows: what particular figures plot. Every table renders the
+    declared columns instead; a name the run does not declare (or store) drops that part with a note."""
 
-    key: str
-    title: str
-    digits: str
-    best: str | None  # "max", "min", "truth" (closest to the ground truth's value) or None
-    truth_key: str | None = None
-
-    def text(self, value: Any) -> str:
-        return _number(value, self.digits)
-
-
-def _fwhm_column(z_um: float) -> Column:
-    return Column(f"fwhm_um_z{z_um:g}", f"FWHM z = {z_um:g} µm", ".1f", "truth", f"fwhm_truth_um_z{z_um:g}")
-
-
-QUALITY_COLUMNS = (
-    Column("ssim", "SSIM", ".4f", "max"),
-    Column("psnr_db", "PSNR (dB)", ".2f", "max"),
-    Column("nrmse", "NRMSE", ".4f", "min"),
-    Column("mse", "MSE", ".3e", "min"),
-    *(_fwhm_column(z) for z in PROFILE_Z_UM),
-)
-COST_COLUMNS = (
-    Column("iterations", "iterations", ".0f", None),
-    Column("wall_s", "wall time (s)", ".3g", "min"),
-    Column("cpu_s", "CPU time (s)", ".3g", "min"),
-    Column("peak_mem_mb", "peak memory (MiB)", ".0f", "min"),
-    Column("peak_gpu_mem_mb", "peak GPU memory (MiB)", ".0f", "min"),
-)
-VELOCITY_COLUMNS = (
-    Column("velocity_rms_pct", "u RMS error (% of max u)", ".2f", "min"),
-    Column("velocity_bias_pct", "u bias (% of max u)", ".2f", None),
-    Column("velocity_v_rms_pct", "v RMS error (% of max u)", ".2f", "min"),
-    Column("velocity_rejected_frac", "rejected slices", ".1%", "min"),
-)
-DIRECTIONS = {c.key: c.best for c in (*QUALITY_COLUMNS, *COST_COLUMNS)}
+    wall_time: str = "wall_s"
+    """x axis of the time-against-quality figure and the study's time bars (an engine column)."""
+    quality: tuple[str, ...] = ("velocity_rms_pct", "mask_nrmse")
+    """Its panels: the velocity error and the NRMSE inside the beamlet mask (metrics/velocity.py,
+    metrics/beamlet_mask.py)."""
+    fwhm: str = "fwhm_um_z{z:g}"
+    fwhm_truth: str = "fwhm_truth_um_z{z:g}"
+    """The FWHM per profile depth z (µm) of the reconstruction and of the truth (metrics/fwhm.py), shown in
+    the profile legend."""
+    velocity_table: str = "velocity"
+    """The artifact table of the velocity metric (``<metric name>.parquet``): the velocity profiles."""
 
 
-def _number(value: Any, digits: str) -> str:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        return html.escape(str(value))
-    return "—" if not math.isfinite(number) else format(number, digits)
+FIGURE_NAMES = FigureNames()
 
 
 def _finite(value: Any) -> bool:
@@ -131,6 +113,17 @@ class JobView:
     @property
     def ok(self) -> bool:
         return bool((self.rows["status"] == "ok").all())
+
+    @property
+    def baseline(self) -> bool:
+        """A trivial baseline method (``Method.baseline``): the floor, never the best."""
+        return "baseline" in self.rows and bool(self.rows["baseline"].iloc[0])
+
+    @property
+    def warnings(self) -> list[str]:
+        """The job's distinct metric warnings (a metric skipped, with its file and reason)."""
+        text = self.value("metric_warnings")
+        return list(dict.fromkeys(text.splitlines())) if isinstance(text, str) else []
 
     def value(self, column: str, instant: int | None = None) -> Any:
         """The job's ``column`` at ``instant`` (None: the first finite value of any instant)."""
@@ -215,7 +208,8 @@ def _value_order(key: str) -> Callable[[Any], tuple]:
 
 
 def load_jobs(run_dir: Path, table: pd.DataFrame) -> list[JobView]:
-    """The run's jobs, ordered by method and swept values, each with a unique label and a colour."""
+    """The run's jobs, ordered by method and swept values, each with a unique label and its method's colour
+    (a shade of it per label when a method has several)."""
     jobs = []
     for key, rows in table.groupby("job_key", sort=False):
         first = rows.iloc[0]
@@ -235,13 +229,14 @@ def load_jobs(run_dir: Path, table: pd.DataFrame) -> list[JobView]:
         seen[(job.dataset, job.label)] = count + 1
         if count:
             job.label += f" #{count + 1}"
-    palette = colormaps["tab10" if len({j.label for j in jobs}) <= 10 else "tab20"]
-    colours: dict[str, str] = {}
+    variants: dict[str, list[str]] = {}
     for job in jobs:
-        if job.label not in colours:
-            rgba = palette(len(colours) % palette.N)
-            colours[job.label] = "#{:02x}{:02x}{:02x}".format(*(round(255 * c) for c in rgba[:3]))
-        job.colour = colours[job.label]
+        variants.setdefault(job.method, [])
+        if job.label not in variants[job.method]:
+            variants[job.method].append(job.label)
+    for job in jobs:
+        labels = variants[job.method]
+        job.colour = figures.variant_colour(figures.method_colour(job.method), labels.index(job.label), len(labels))
     return jobs
 
 
@@ -286,7 +281,10 @@ table{border-collapse:collapse;margin:.5em 0 1em;font-size:.85em}
 th,td{border:1px solid #ccd;padding:.25em .55em;text-align:right;vertical-align:top}
 th{background:#eef;text-align:center}td.text,th.text{text-align:left}
 td.best{font-weight:bold;background:#e3f5e1}tr.truth td{color:#555;font-style:italic}
-tr.failed td{color:#a00}.note{background:#fff8e0;border-left:4px solid #e0b000;padding:.4em .8em;margin:.6em 0}
+tr.failed td{color:#a00}tr.baseline td{background:#f3f3f5;color:#555}
+td.floor{background:#fde0dc}.flag{color:#b00;font-weight:bold;margin-left:.25em}
+.tag{font-size:.8em;color:#666;margin-left:.3em}
+.note{background:#fff8e0;border-left:4px solid #e0b000;padding:.4em .8em;margin:.6em 0}
 img{max-width:100%;height:auto;display:block;margin:.4em 0}
 code,pre{font-family:ui-monospace,Menlo,Consolas,monospace;font-size:.85em}
 pre{background:#f6f6f8;padding:.6em;overflow-x:auto;white-space:pre-wrap}
@@ -315,7 +313,10 @@ def _image(data: bytes, alt: str) -> str:
 
 
 def _swatch(job: JobView) -> str:
-    return f'<span class="job"><span class="swatch" style="background:{job.colour}"></span>{_e(job.label)}</span>'
+    """The job's label after a square of its colour, tagged when it is a baseline."""
+    tag = '<span class="tag">(baseline)</span>' if job.baseline else ""
+    return (f'<span class="job"><span class="swatch" style="background:{job.colour}"></span>{_e(job.label)}'
+            f"</span>{tag}")
 
 
 @dataclass
@@ -341,24 +342,15 @@ def _table(headers: Sequence[str], rows: Iterable[tuple[str, Sequence[Cell]]]) -
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def _best_index(values: Sequence[Any], best: str | None, targets: Sequence[Any] | None = None) -> set[int]:
-    """Positions of the best finite value(s): largest, smallest, or closest to the target."""
-    if best is None:
+def _best_index(values: Sequence[Any], column: Column, eligible: Sequence[bool] | None = None) -> set[int]:
+    """Positions of the best finite value(s) of ``column`` (its ``better`` direction) among the eligible
+    ones (default: all); none when fewer than two compete or the column has no direction."""
+    scores = [(float(v), i) for i, v in enumerate(values)
+              if _finite(v) and (eligible is None or eligible[i])]
+    if column.better == "none" or len(scores) < 2:
         return set()
-    scores = []
-    for i, v in enumerate(values):
-        if not _finite(v):
-            continue
-        if best == "truth":
-            if targets is None or not _finite(targets[i]):
-                continue
-            scores.append((abs(float(v) - float(targets[i])), i))
-        else:
-            scores.append((-float(v) if best == "max" else float(v), i))
-    if len(scores) < 2:
-        return set()
-    top = min(s for s, _ in scores)
-    return {i for s, i in scores if s == top}
+    top = max(scores)[0] if column.better == "higher" else min(scores)[0]
+    return {i for v, i in scores if v == top}
 
 
 def _section(kind: str, anchor: str, title: str, body: str, level: int = 3) -> str:
@@ -374,6 +366,7 @@ class Report:
     manifest: dict[str, Any]
     table: pd.DataFrame
     jobs: list[JobView]
+    columns: tuple[Column, ...] = ()
     progress: bool = False
     toc: list[tuple[int, str, str]] = field(default_factory=list)
     ids: int = 0
@@ -384,7 +377,7 @@ class Report:
         table = read_results(run_dir)
         manifest = json.loads((run_dir / MANIFEST).read_text())
         jobs = load_jobs(run_dir, table) if len(table) else []
-        return cls(run_dir, manifest, table, jobs, progress)
+        return cls(run_dir, manifest, table, jobs, ResultStore(run_dir).read_columns(), progress)
 
     # ---------------------------------------------------------- shared data
     @property
@@ -427,6 +420,21 @@ class Report:
         pairs = rows[["instant", "t_s"]].drop_duplicates("instant").sort_values("instant")
         return [(int(i), float(t)) for i, t in zip(pairs["instant"], pairs["t_s"])]
 
+    def declared(self, name: str) -> Column | None:
+        """The declared column ``name``, None when no job declared it."""
+        return next((c for c in self.columns if c.name == name), None)
+
+    def scoped(self, scope: str, jobs: list[JobView], instant: int | None = None) -> list[Column]:
+        """The declared ``scope`` columns with a finite value for one of ``jobs`` (at ``instant``), headline
+        columns first, otherwise in declaration order."""
+        found = [c for c in self.columns if c.scope == scope and any(_finite(j.value(c.name, instant)) for j in jobs)]
+        return sorted(found, key=lambda c: not c.headline)
+
+    @cached_property
+    def ranking(self) -> Column | None:
+        """The first headline per-instant column with a direction: picks the jobs the volume figures show."""
+        return next((c for c in self.columns if c.headline and c.scope == "instant" and c.better != "none"), None)
+
     def _id(self, kind: str, *parts: Any) -> str:
         """A unique element id: the slug of ``kind`` and ``parts`` and a running number."""
         self.ids += 1
@@ -440,18 +448,18 @@ class Report:
 
     # ---------------------------------------------------------- page
     def html(self) -> str:
-        body = [self._header()]
+        """The page: header, leaderboard, contents, study, datasets, failures, warnings, metadata."""
+        head = [self._header(), self._leaderboard()]
+        body = []
         work = [(d, i, t) for d in self.datasets() for i, t in self.instants(d)]
         with tqdm(total=len(work) + len(self.datasets()), desc="report", unit="section",
                   disable=not self.progress, leave=False) as bar:
             if self.study:
                 body.append(self._study())
-            if not self.jobs:
-                body.append(_note("This run has no finished jobs yet: run it (again) to fill the report."))
             for dataset in self.datasets():
                 anchor = self._anchor(2, "dataset", f"Dataset {dataset}", dataset)
-                parts = [f'<section class="dataset" id="{anchor}"><h2>{_e("Dataset " + dataset)}</h2>']
-                parts.append(self._dataset_params(dataset))
+                parts = [f'<section class="dataset" id="{anchor}"><h2>{_e("Dataset " + dataset)}</h2>',
+                         self._dataset_params(dataset), self._cost(dataset)]
                 for instant, t_s in self.instants(dataset):
                     parts.append(self._instant(dataset, instant, t_s))
                     bar.update()
@@ -461,6 +469,7 @@ class Report:
                 body.append("".join(parts))
                 bar.update()
             body.append(self._failed())
+            body.append(self._warnings())
             body.append(self._metadata())
         toc = "".join(f'<li style="margin-left:{(level - 2) * 1.2}em"><a href="#{a}">{_e(t)}</a></li>'
                       for level, a, t in self.toc)
@@ -470,7 +479,7 @@ class Report:
             f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
             '<meta name="viewport" content="width=device-width, initial-scale=1">'
             f"<title>{_e(title)}</title><style>{CSS}</style></head><body>"
-            f"{body[0]}<nav><h2>Contents</h2><ul>{toc}</ul></nav>{''.join(body[1:])}</body></html>\n"
+            f"{''.join(head)}<nav><h2>Contents</h2><ul>{toc}</ul></nav>{''.join(body)}</body></html>\n"
         )
 
     def _header(self) -> str:
@@ -491,7 +500,112 @@ class Report:
         texts = sorted({job.param_text("dataset_params") for job in self.jobs_of(dataset)})
         return "".join(f"<p>Dataset parameters: <code>{_e(t or 'defaults')}</code></p>" for t in texts)
 
-    # ---------------------------------------------------------- per instant
+    # ---------------------------------------------------------- leaderboard
+    def _leaderboard(self) -> str:
+        """Method × dataset with the headline columns, best and floor marked, and the time-quality figure."""
+        title = "Leaderboard"
+        anchor = self._anchor(2, "leaderboard", title)
+        if not self.jobs:
+            return _section("leaderboard", anchor, title, _note(
+                "This run has no finished jobs yet: run it (again) to fill the report."), 2)
+        labels = {j.key: j.label for j in self.jobs}
+        board = leaderboard.build(self.table.assign(method=self.table["job_key"].map(labels)), self.columns)
+        ordered = sorted(board.columns, key=lambda c: SCOPE_ORDER.index(c.scope))
+        shown = [c for c in ordered if board.frame[c.name].notna().any()]
+        omitted = [c.heading for c in ordered if c not in shown]
+        by_label = {(j.dataset, j.label): j for j in self.jobs}
+        order = {key: k for k, key in enumerate(by_label)}  # the jobs' order: swept values by value
+        records = sorted(board.frame.to_dict("records"),
+                         key=lambda r: (r["dataset"], r["baseline"], order[(r["dataset"], r["method"])]))
+        rows = []
+        for row in records:
+            dataset, label = row["dataset"], row["method"]
+            flagged = {c.name for c in board.below_floor(dataset, label)}
+            cells = [Cell(_e(dataset), ("text",)), Cell(_swatch(by_label[(dataset, label)]), ("text",))]
+            for column in shown:
+                text, classes = _e(column.text(row[column.name])), []
+                if board.best(dataset, column) == label:
+                    classes.append("best")
+                if column.name in flagged:
+                    classes.append("floor")
+                    text += '<span class="flag" title="not better than the best baseline">!</span>'
+                cells.append(Cell(text, tuple(classes)))
+            rows.append(("baseline" if row["baseline"] else "", cells))
+        parts = [_table(["dataset", "method", *(c.heading for c in shown)], rows) if rows else
+                 _note("No job succeeded: the leaderboard is empty.")]
+        parts.append(
+            "<p>Per dataset: the best real method per column in <strong>bold green</strong>; grey rows marked "
+            "(baseline) are trivial reconstructions, the floor; a red cell with "
+            '<span class="flag">!</span> marks a real method that does not beat the best baseline of its '
+            "dataset on that column. Per-instant columns are taken at the job's worst instant; time and memory "
+            "are per job.</p>")
+        if omitted:
+            parts.append(_note(f"Undefined for every job of this run, so not shown: {', '.join(omitted)}."))
+        n_failed = sum(not j.ok for j in self.jobs)
+        n_warnings = sum(len(j.warnings) for j in self.jobs)
+        if n_failed or n_warnings:
+            parts.append(f'<p>{n_failed} job(s) failed and are not ranked (<a href="#failed">failed jobs</a>); '
+                         f'{n_warnings} metric warning(s) (<a href="#warnings">metric warnings</a>).</p>')
+        parts.append(self._time_quality(records, board, by_label))
+        return _section("leaderboard", anchor, title, "".join(parts), 2)
+
+    def _time_quality(self, records: list[dict[str, Any]], board: leaderboard.Leaderboard,
+                      by_label: dict[tuple[str, str], JobView]) -> str:
+        """Wall time against the :data:`FIGURE_NAMES` quality columns, one point per leaderboard row."""
+        title = "Time against quality"
+        anchor = self._anchor(3, "timequality", title)
+        names = set(board.frame.columns)
+        time_column = self.declared(FIGURE_NAMES.wall_time)
+        quality = [c for n in FIGURE_NAMES.quality
+                   if (c := self.declared(n)) is not None and n in names and board.frame[n].notna().any()]
+        if time_column is None or time_column.name not in names or not quality:
+            return _section("timequality", anchor, title, _note(
+                f"The run does not record {', '.join((FIGURE_NAMES.wall_time, *FIGURE_NAMES.quality))} as "
+                "headline columns with values: the time-against-quality figure is omitted."))
+        points = [figures.Point(row["method"], row["dataset"], by_label[(row["dataset"], row["method"])].colour,
+                                bool(row["baseline"]), float(row[time_column.name]),
+                                {c.name: float(row[c.name]) for c in quality})
+                  for row in records]
+        alt = f"Time against quality: {time_column.label} against " + " and ".join(c.label for c in quality)
+        caption = ("<p>One point per method and dataset (values of the leaderboard): colour per method, marker per "
+                   "dataset, hollow markers for the baselines. Down and to the left is better; a job without a "
+                   "value (e.g. every slice rejected) has no point in that panel.</p>")
+        image = figures.time_quality(points, time_column, quality)
+        return _section("timequality", anchor, title, _image(image, alt) + caption)
+
+    def _column_table(self, jobs: list[JobView], columns: list[Column], instant: int | None = None) -> str:
+        """One row per job, one column per declared column, the best real job's value in bold; a column
+        ``truth_<name>`` declared beside ``<name>`` is shown as the ground-truth row instead."""
+        names = {c.name for c in columns}
+        shown = [c for c in columns if not (c.name.startswith(TRUTH_PREFIX) and c.name[len(TRUTH_PREFIX):] in names)]
+        rows = []
+        if any(TRUTH_PREFIX + c.name in names for c in shown):
+            cells = [Cell("ground truth", ("text",)), Cell("", ("text",))]
+            for c in shown:
+                known = [v for j in jobs if _finite(v := j.value(TRUTH_PREFIX + c.name, instant))]
+                cells.append(Cell(_e(c.text(known[0] if known else None)) if TRUTH_PREFIX + c.name in names else ""))
+            rows.append(("truth", cells))
+        real = [j.ok and not j.baseline for j in jobs]
+        values = {c.name: [j.value(c.name, instant) for j in jobs] for c in shown}
+        best = {c.name: _best_index(values[c.name], c, real) for c in shown}
+        for k, job in enumerate(jobs):
+            status = "ok" if job.ok else '<a href="#failed">failed</a>'
+            cells = [Cell(_swatch(job), ("text",)), Cell(status, ("text",))]
+            cells += [Cell(_e(c.text(values[c.name][k])), ("best",) if k in best[c.name] else ()) for c in shown]
+            rows.append(("failed" if not job.ok else "baseline" if job.baseline else "", cells))
+        return _table(["job", "status", *(c.heading for c in shown)], rows)
+
+    def _cost(self, dataset: str) -> str:
+        """The per-job columns (time, memory, iterations) of the dataset's jobs."""
+        title = f"{dataset}: cost"
+        anchor = self._anchor(3, "cost", title, dataset)
+        jobs = self.jobs_of(dataset)
+        columns = self.scoped("job", jobs)
+        if not columns:
+            return _section("cost", anchor, title, _note("No per-job columns (time, memory) were declared."))
+        caption = "<p>Per job, all instants together; the best value of a real method in bold.</p>"
+        return _section("cost", anchor, title, self._column_table(jobs, columns) + caption)
+
     def _instant(self, dataset: str, instant: int, t_s: float) -> str:
         title = f"{dataset}, instant t{instant} = {t_s:g} s"
         anchor = self._anchor(3, "instant", title, dataset, instant)
@@ -502,43 +616,29 @@ class Report:
 
     def _metrics(self, dataset: str, instant: int, jobs: list[JobView]) -> str:
         anchor = self._id("metrics", dataset, instant)
-        quality = [c for c in QUALITY_COLUMNS if any(_finite(j.value(c.key, instant)) for j in jobs)]
-        cost = [c for c in COST_COLUMNS if any(_finite(j.value(c.key, instant)) for j in jobs)]
-        notes = []
-        if not quality:
-            notes.append(_note("No quality metrics: this run has no ground truth (or no job succeeded), so SSIM, "
-                               "PSNR, NRMSE, MSE and FWHM are omitted; only the cost columns are shown."))
-        columns = quality + cost
-        values = {c.key: [j.value(c.key, instant) for j in jobs] for c in columns}
-        targets = {c.key: [j.value(c.truth_key, instant) for j in jobs] for c in columns if c.truth_key}
-        best = {c.key: _best_index(values[c.key], c.best, targets.get(c.key)) for c in columns}
-        rows = []
-        truth_fwhm = [c for c in quality if c.truth_key]
-        if truth_fwhm:
-            cells = [Cell("ground truth", ("text",)), Cell("", ("text",))]
-            for c in columns:
-                known = [v for v in targets.get(c.key, []) if _finite(v)]
-                cells.append(Cell(c.text(float(np.median(known))) if known else ""))
-            rows.append(("truth", cells))
-        for k, job in enumerate(jobs):
-            status = "ok" if job.ok else '<a href="#failed">failed</a>'
-            cells = [Cell(_swatch(job), ("text",)), Cell(status, ("text",))]
-            cells += [Cell(c.text(values[c.key][k]), ("best",) if k in best[c.key] else ()) for c in columns]
-            rows.append(("" if job.ok else "failed", cells))
-        headers = ["job", "status", *(c.title for c in columns)]
-        caption = ("<p>Best value per column in bold (FWHM: closest to the ground truth's). Times and memory are "
-                   "per job (all instants).</p>")
-        return _section("metrics", anchor, "Metrics", "".join(notes) + _table(headers, rows) + caption, 4)
+        columns = self.scoped("instant", jobs, instant)
+        if not columns:
+            return _section("metrics", anchor, "Metrics", _note(
+                "No per-instant metrics: this run has no ground truth (or no job succeeded), so the metrics that "
+                "compare with it are omitted."), 4)
+        caption = ("<p>Every per-instant column the metrics declare, headline columns first; the best value of a "
+                   "real method in bold (not for columns without a better direction, such as a width to compare "
+                   "with the truth's); baselines in grey.</p>")
+        return _section("metrics", anchor, "Metrics", self._column_table(jobs, columns, instant) + caption, 4)
 
     def _figure_jobs(self, jobs: list[JobView], instant: int) -> tuple[list[JobView], str]:
-        """The jobs with a stored reconstruction, at most :data:`MAX_FIGURE_JOBS` (best SSIM first), and a note."""
+        """The jobs with a stored reconstruction, at most :data:`MAX_FIGURE_JOBS` (best :attr:`ranking`
+        first), and a note."""
         stored = [j for j in jobs if j.ok and j.volume("recon", instant) is not None]
-        if len(stored) <= MAX_FIGURE_JOBS:
-            return stored, ""
-        ranked = sorted(stored, key=lambda j: -float(j.value("ssim", instant)) if _finite(j.value("ssim", instant))
+        column = self.ranking
+        if len(stored) <= MAX_FIGURE_JOBS or column is None:
+            return stored[:MAX_FIGURE_JOBS], ""
+        sign = -1.0 if column.better == "higher" else 1.0
+        ranked = sorted(stored, key=lambda j: sign * float(v) if _finite(v := j.value(column.name, instant))
                         else math.inf)
         chosen = set(id(j) for j in ranked[:MAX_FIGURE_JOBS])
-        note = _note(f"{len(stored)} jobs have volumes; the figure shows the {MAX_FIGURE_JOBS} with the best SSIM.")
+        note = _note(f"{len(stored)} jobs have volumes; the figure shows the {MAX_FIGURE_JOBS} with the best "
+                     f"{column.label}.")
         return [j for j in stored if id(j) in chosen], note
 
     def _volume_panels(self, jobs: list[JobView], instant: int) -> tuple[list[figures.Panel], EvalGrid | None, bool]:
@@ -590,11 +690,12 @@ class Report:
             table = table[table["instant"] == instant] if "instant" in table else table
             if not len(table):
                 continue
-            fwhm = {z: float(job.value(f"fwhm_um_z{z:g}", instant)) for z in PROFILE_Z_UM}
+            depths = sorted(set(table["z_um"]))
+            fwhm = {z: float(job.value(FIGURE_NAMES.fwhm.format(z=z), instant)) for z in depths}
             curves.append(figures.ProfileCurve(job.label, job.colour, table, fwhm))
             if truth is None and "truth" in table and table["truth"].notna().any():
                 truth = table
-                truth_fwhm = {z: float(job.value(f"fwhm_truth_um_z{z:g}", instant)) for z in PROFILE_Z_UM}
+                truth_fwhm = {z: float(job.value(FIGURE_NAMES.fwhm_truth.format(z=z), instant)) for z in depths}
         if not curves:
             return _section("profiles", anchor, title, _note("No stored profiles (profiles.parquet) for this instant."),
                             4)
@@ -610,28 +711,34 @@ class Report:
         anchor = self._anchor(3, "convergence", title, dataset)
         series = [figures.Series(j.label, j.colour, h) for j in self.jobs_of(dataset)
                   if j.ok and (h := j.table("history")) is not None and {"iteration", "wall_s", "instant"} <= set(h)]
-        if not series:
-            return _section("convergence", anchor, title, _note("No job stored a history (history.parquet)."))
-        with_ssim = any("ssim" in s.table and s.table["ssim"].notna().any() for s in series)
-        notes = "" if with_ssim else _note("No in-run volume SSIM in the histories (no ground truth): only the "
-                                           "loss and residual are plotted.")
-        caption = ("<p>Classical methods record the projection residual ‖b − Ax‖/‖b‖, neural fields the training "
-                   "loss; line style: instant (solid t0, dashed t1). The in-run SSIM is computed by each method "
-                   "on min-max normalised volumes and may differ from the metric table's.</p>")
-        image = figures.convergence(series, with_ssim=with_ssim)
+        columns = [c for c in self.columns if c.headline and c.scope != "job"
+                   and any(c.name in s.table and s.table[c.name].notna().any() for s in series)]
+        with_error = any(figures.diagnostic_column(s.table) for s in series)
+        if not columns and not with_error:
+            return _section("convergence", anchor, title, _note(
+                "No job stored a history (history.parquet) with a score or a loss or residual."))
+        notes = "" if columns else _note("No engine scores in the histories (no ground truth): only the methods' "
+                                         "own loss or residual is plotted.")
+        caption = ("<p>Top row: each method's own diagnostic, the projection residual ‖b − Ax‖/‖b‖ (classical "
+                   "methods) or the training loss (neural fields). Below: the headline metrics of the iterates each "
+                   "method handed to the engine, scored by the same metric plug-ins, with the same normalisation, "
+                   "as the tables (per-pair metrics drawn once). Line style: instant (solid t0, dashed t1).</p>")
+        image = figures.convergence(series, columns)
         return _section("convergence", anchor, title, notes + caption + _image(image, title))
 
     def _velocity(self, dataset: str) -> str:
+        """The per-pair columns (velocity errors) and the velocity profiles of the velocity metric's table."""
         title = f"{dataset}: velocity"
         anchor = self._anchor(3, "velocity", title, dataset)
         jobs = [j for j in self.jobs_of(dataset) if j.ok]
-        tables = {j.key: t for j in jobs if (t := j.table("velocity")) is not None and len(t)}
-        has_columns = any(_finite(j.value(c.key)) for j in jobs for c in VELOCITY_COLUMNS)
-        if not tables and not has_columns:
+        columns = self.scoped("pair", jobs)
+        tables = {j.key: t for j in jobs if (t := j.table(FIGURE_NAMES.velocity_table)) is not None and len(t)}
+        if not tables and not columns:
             return _section("velocity", anchor, title, _note(
-                "No velocity results (velocity.parquet): the run has a single instant, no beamlets or no known "
-                "displacement."))
-        parts = [self._velocity_table(jobs, tables)]
+                "No velocity results: the run has a single instant, no beamlets or no known displacement."))
+        parts = [self._column_table(jobs, columns) + (
+            "<p>Metrics of the pair of instants; the ground-truth row is the same metric on the true volumes, the "
+            "floor that correlation allows on this grid.</p>") if columns else _note("No per-pair metric values.")]
         series, truth_volume, analytic = [], None, None
         for job in jobs:
             table = tables.get(job.key)
@@ -666,61 +773,35 @@ class Report:
             height = (grid.bounds_um[2][1] - grid.bounds_um[2][0]) if grid is not None else 1800.0
         return (lambda z: z / float(height)), f"z / H (H = {float(height):g} µm)"
 
-    def _velocity_table(self, jobs: list[JobView], tables: dict[str, pd.DataFrame]) -> str:
-        """Errors per job from the result columns, else recomputed from velocity.parquet."""
-        def errors(job: JobView, prefix: str, source: str) -> dict[str, float]:
-            found = {c.key: job.value(prefix + c.key) for c in VELOCITY_COLUMNS}
-            if any(_finite(v) for v in found.values()):
-                return found
-            table = tables.get(job.key)
-            if table is None or "true_u_um_s" not in table:
-                return found
-            if "source" in table:
-                table = table[table["source"] == source]
-            return velocity_errors(table) if len(table) else found
-
-        entries = [(job, errors(job, "", "recon")) for job in jobs]
-        floors = [errors(job, "truth_", "truth") for job in jobs]
-        floor = next((v for v in floors if any(_finite(x) for x in v.values())), None)
-        if not any(_finite(v) for _, values in entries for v in values.values()):
-            return _note("No velocity errors: the true displacement is unknown for this dataset.")
-        best = {c.key: _best_index([values[c.key] for _, values in entries], c.best) for c in VELOCITY_COLUMNS}
-        rows = []
-        if floor is not None:
-            rows.append(("truth", [Cell("ground-truth volumes (correlation floor)", ("text",))]
-                         + [Cell(c.text(floor[c.key])) for c in VELOCITY_COLUMNS]))
-        for k, (job, values) in enumerate(entries):
-            rows.append(("", [Cell(_swatch(job), ("text",))]
-                         + [Cell(c.text(values[c.key]), ("best",) if k in best[c.key] else ()) for c in VELOCITY_COLUMNS]))
-        return _table(["job", *(c.title for c in VELOCITY_COLUMNS)], rows)
-
     # ---------------------------------------------------------- sweep
     def _study(self) -> str:
         study = self.study
         title = f"Study: {study.get('title', study.get('name', ''))}"
         anchor = self._anchor(2, "study", title)
-        metric = str(study.get("metric", "ssim"))
+        metric = str(study.get("metric", ""))
         instant = int(study.get("instant", 0))
         parts = [f"<p>Metric <code>{_e(metric)}</code> at instant t{_e(instant)}; rows "
                  f"<code>{_e(study.get('rows', '—'))}</code>, columns <code>{_e(study.get('columns') or '—')}</code>."
                  "</p>"]
-        if metric not in self.table:
+        column = (self.declared(metric) or Column(metric, metric)) if metric in self.table else None
+        if column is None:
             parts.append(_note(f"The results have no column {metric!r}: the study table is omitted."))
         for dataset in self.datasets():
             jobs = [j for j in self.jobs_of(dataset) if j.labels]
             if not jobs:
                 continue
             parts.append(f"<h3>{_e(dataset)}</h3>")
-            if metric in self.table:
-                parts.append(self._study_tables(jobs, study, metric, instant))
-            times = [(j.label, float(j.value("wall_s")), j.colour) for j in jobs if j.ok and _finite(j.value("wall_s"))]
+            if column is not None:
+                parts.append(self._study_tables(jobs, study, column, instant))
+            times = [(j.label, float(v), j.colour) for j in jobs
+                     if j.ok and _finite(v := j.value(FIGURE_NAMES.wall_time))]
             if times:
                 labels, seconds, colours = zip(*times)
                 parts.append("<h4>Time per job</h4>" + _image(figures.time_bars(labels, seconds, colours),
                                                              "wall time per job"))
         return f'<section class="study" id="{anchor}"><h2>{_e(title)}</h2>{"".join(parts)}</section>'
 
-    def _study_tables(self, jobs: list[JobView], study: dict[str, Any], metric: str, instant: int) -> str:
+    def _study_tables(self, jobs: list[JobView], study: dict[str, Any], column: Column, instant: int) -> str:
         """A 2-D table and heat map per method (rows × columns given), else a table and plot per swept key."""
         ok = [j for j in jobs if j.ok]
         rows_key, columns_key = study.get("rows"), study.get("columns")
@@ -728,22 +809,23 @@ class Report:
         if rows_key and columns_key and any(rows_key in j.labels and columns_key in j.labels for j in ok):
             for method in dict.fromkeys(j.method for j in ok):
                 points = [j for j in ok if j.method == method and rows_key in j.labels and columns_key in j.labels]
-                grid = self._pivot(points, rows_key, columns_key, metric, instant)
-                parts.append(f"<h4>{_e(method)}: {_e(metric)} over {_e(rows_key)} × {_e(columns_key)}</h4>")
-                parts.append(self._pivot_html(grid, rows_key, metric))
-                parts.append(_image(figures.study_heatmap(grid, rows=rows_key, columns=columns_key, metric=metric),
-                                    f"{metric} heat map"))
+                grid = self._pivot(points, rows_key, columns_key, column.name, instant)
+                parts.append(f"<h4>{_e(method)}: {_e(column.label)} over {_e(rows_key)} × {_e(columns_key)}</h4>")
+                parts.append(self._pivot_html(grid, rows_key, column))
+                parts.append(_image(figures.study_heatmap(grid, rows=rows_key, columns=columns_key,
+                                                          metric=column.heading), f"{column.label} heat map"))
             return "".join(parts)
         keys = list(dict.fromkeys([k for k in (rows_key,) if k] + [k for j in ok for k in j.labels]))
-        colours = {j.method: j.colour for j in ok}
+        colours = {j.method: figures.method_colour(j.method) for j in ok}
         for key in keys:
             points = [j for j in ok if key in j.labels]
             if not points:
                 continue
-            table = self._pivot(points, key, None, metric, instant)
-            parts.append(f"<h4>{_e(metric)} against {_e(key)}</h4>")
-            parts.append(self._pivot_html(table, key, metric))
-            parts.append(_image(figures.study_lines(table, colours, key=key, metric=metric), f"{metric} vs {key}"))
+            table = self._pivot(points, key, None, column.name, instant)
+            parts.append(f"<h4>{_e(column.label)} against {_e(key)}</h4>")
+            parts.append(self._pivot_html(table, key, column))
+            parts.append(_image(figures.study_lines(table, colours, key=key, metric=column.heading),
+                                f"{column.label} vs {key}"))
         if not parts:
             parts.append(_note("No successful study point: the study table is empty."))
         return "".join(parts)
@@ -762,16 +844,16 @@ class Report:
         return table.reindex(index=order_rows, columns=order_columns)
 
     @staticmethod
-    def _pivot_html(table: pd.DataFrame, rows_key: str, metric: str) -> str:
+    def _pivot_html(table: pd.DataFrame, rows_key: str, column: Column) -> str:
         values = table.to_numpy(dtype=float)
-        best = _best_index(list(values.ravel()), DIRECTIONS.get(metric, "max"))
+        best = _best_index(list(values.ravel()), column)
         columns = list(table.columns)
         rows = []
         for i, index in enumerate(table.index):
             cells = [Cell(_e(index), ("text",))]
             for j in range(len(columns)):
                 flat = i * len(columns) + j
-                cells.append(Cell(_number(values[i, j], ".4g"), ("best",) if flat in best else ()))
+                cells.append(Cell(_e(column.text(values[i, j])), ("best",) if flat in best else ()))
             rows.append(("", cells))
         return _table([rows_key, *(str(c) for c in columns)], rows)
 
@@ -790,6 +872,16 @@ class Report:
             items.append(f"<li><strong>{_e(job.label)}</strong> on {_e(job.dataset)}: "
                          f'<code class="error">{_e(error)}</code>{details}</li>')
         return _section("failed", anchor, "Failed jobs", f"<ul>{''.join(items)}</ul>", 2)
+
+    def _warnings(self) -> str:
+        """Every metric warning of every job: a metric skipped, with its file and the reason."""
+        anchor, title = "warnings", "Metric warnings"
+        self.toc.append((2, anchor, title))
+        items = [f"<li><strong>{_e(job.label)}</strong> on {_e(job.dataset)}: <code>{_e(w)}</code></li>"
+                 for job in self.jobs for w in job.warnings]
+        if not items:
+            return _section("warnings", anchor, title, "<p>None: every metric scored every job.</p>", 2)
+        return _section("warnings", anchor, title, f"<ul>{''.join(items)}</ul>", 2)
 
     def _metadata(self) -> str:
         anchor = "metadata"

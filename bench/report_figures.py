@@ -4,12 +4,14 @@ Figures are drawn on :class:`matplotlib.figure.Figure` objects with the Agg
 canvas (no pyplot state, no display needed). Volumes are indexed [z, y, x]
 on an :class:`bench.problem.EvalGrid` and already normalised to [0, 1], so
 every figure of volumes shares one colour scale. Each series is named by a
-job label and drawn in the colour the report gave that label, the same in
-every figure.
+job label and drawn in its method's colour (:func:`method_colour`), the same
+in every figure and every report; the jobs of one method that differ in their
+parameters (a sweep) get shades of that colour (:func:`variant_colour`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import math
 from dataclasses import dataclass
@@ -18,18 +20,46 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import LightSource
+from matplotlib.colors import LightSource, hsv_to_rgb, to_hex, to_rgb
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.lines import Line2D
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 from skimage.measure import marching_cubes
 
+from bench.columns import Column
 from bench.problem import EvalGrid
 
 DPI = 90
 TRUTH_COLOUR = "black"
 TRUTH_PANEL_COLOUR = "#808080"
 ISO_LEVELS = (0.5, 0.65, 0.8)  # fractions of the normalised intensity
+# The built-in methods' colours (tab10 without its grey, kept for the truth); others: method_colour.
+METHOD_COLOURS = {
+    "rld": "#1f77b4", "sart": "#ff7f0e", "mart": "#2ca02c", "hash": "#d62728", "fourier": "#9467bd",
+    "backprojection": "#8c564b", "zsmear": "#e377c2", "constant": "#bcbd22",
+}
+DATASET_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+LABELLED_POINTS = 16  # the time-against-quality figure names its points up to this many
+
+
+def method_colour(method: str) -> str:
+    """The colour of ``method`` in every figure and report: fixed for the built-in methods, else a hue,
+    saturation and value derived from a hash of the name (``#rrggbb``)."""
+    if method in METHOD_COLOURS:
+        return METHOD_COLOURS[method]
+    h, s, v = hashlib.sha256(method.encode("utf-8")).digest()[:3]
+    return to_hex(hsv_to_rgb((h / 256, 0.55 + 0.35 * s / 255, 0.55 + 0.3 * v / 255)))
+
+
+def variant_colour(colour: str, k: int, n: int) -> str:
+    """Shade ``k`` of ``n`` of ``colour``: from 40 % towards black (k = 0) to 40 % towards white; the colour
+    itself when n = 1."""
+    if n <= 1:
+        return to_hex(colour)
+    t = 0.8 * k / (n - 1) - 0.4
+    rgb = np.asarray(to_rgb(colour))
+    return to_hex(rgb + t * (1.0 - rgb) if t > 0 else rgb * (1.0 + t))
 
 
 @dataclass(frozen=True)
@@ -39,6 +69,16 @@ class Panel:
     label: str
     volume: np.ndarray
     colour: str
+
+
+def _log_axis(axis) -> None:
+    """Ticks of a log-scaled axis (call after plotting) written as plain numbers, without minor labels: at 1,
+    2 and 5 × 10ⁿ over at most two decades of data, else at most eight powers of ten."""
+    lo, hi = axis.get_data_interval()
+    narrow = lo > 0 and math.isfinite(hi / lo) and hi / lo <= 100
+    axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)) if narrow else LogLocator(numticks=8))
+    axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+    axis.set_minor_formatter(NullFormatter())
 
 
 def png(fig: Figure) -> bytes:
@@ -159,55 +199,124 @@ def isosurfaces(panels: Sequence[Panel], grid: EvalGrid, levels: Sequence[float]
 INSTANT_STYLES = ("-", "--", ":", "-.")
 
 
-def convergence(series: Sequence[Series], *, with_ssim: bool) -> bytes:
-    """Loss or projection residual (top) and volume SSIM (bottom) against iteration and wall time.
+def convergence(series: Sequence[Series], columns: Sequence[Column]) -> bytes:
+    """The method's own loss or residual (top row, log axis) and each of ``columns`` (the engine's scores of
+    the reported iterates) against iteration (left) and wall time (right).
 
-    Each table holds ``instant``, ``iteration``, ``wall_s`` and ``residual``
-    or ``loss`` (and ``ssim`` where measured); instants differ by line style.
+    Each table holds ``instant``, ``iteration``, ``wall_s``, ``residual`` or
+    ``loss`` where the method reports one, and the scored columns; instants
+    differ by line style, a per-pair column is drawn once (instant 0).
     Iterations use a symmetric-log axis (iteration 0, the start volume, is
     kept), wall time a log axis.
     """
-    quantities = ["error", "ssim"] if with_ssim else ["error"]
-    fig = Figure(figsize=(10.5, 3.4 * len(quantities)))
-    axes = fig.subplots(len(quantities), 2, squeeze=False)
-    for row, quantity in enumerate(quantities):
+    with_error = any(diagnostic_column(s.table) for s in series)
+    rows: list[Column | None] = ([None] if with_error else []) + list(columns)
+    fig = Figure(figsize=(10.5, 0.6 + 2.6 * len(rows)))
+    axes = fig.subplots(len(rows), 2, squeeze=False)
+    instants: set[int] = set()
+    for row, column in enumerate(rows):
         for col, x_name in enumerate(("iteration", "wall_s")):
             ax = axes[row, col]
             for s in series:
-                column = _error_column(s.table) if quantity == "error" else "ssim"
-                if column is None or column not in s.table:
+                name = diagnostic_column(s.table) if column is None else column.name
+                if name is None or name not in s.table:
                     continue
-                for instant, rows in s.table.groupby("instant"):
-                    rows = rows[["iteration", "wall_s", column]].dropna()
-                    if x_name == "wall_s":
-                        rows = rows[rows["wall_s"] > 0]
-                    if not len(rows):
+                groups = s.table.groupby("instant")
+                for instant, points in groups:
+                    if column is not None and column.scope != "instant" and instant != min(groups.groups):
                         continue
+                    points = points[["iteration", "wall_s", name]].dropna()
+                    if x_name == "wall_s":
+                        points = points[points["wall_s"] > 0]
+                    if not len(points):
+                        continue
+                    instants.add(int(instant))
                     style = INSTANT_STYLES[int(instant) % len(INSTANT_STYLES)]
-                    ax.plot(rows[x_name], rows[column], style, color=s.colour, marker="." if len(rows) < 30 else None,
-                            label=f"{s.label} ({column}, t{int(instant)})")
+                    ax.plot(points[x_name], points[name], style, color=s.colour,
+                            marker="." if len(points) < 30 else None)
             if x_name == "iteration":
                 ax.set_xscale("symlog", linthresh=1)
+                ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
             else:
                 ax.set_xscale("log")
-            if quantity == "error":
+                _log_axis(ax.xaxis)
+            if column is None:
                 ax.set_yscale("log")
-                ax.set_ylabel("loss or residual ‖b − Ax‖/‖b‖", fontsize=8)
-            else:
-                ax.set_ylabel("volume SSIM (in-run)", fontsize=8)
+                _log_axis(ax.yaxis)
+            ax.set_ylabel("loss or residual ‖b − Ax‖/‖b‖" if column is None else _axis_label(column), fontsize=8)
             ax.set_xlabel("iteration" if x_name == "iteration" else "wall time (s)", fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3, which="both")
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=3, fontsize=7)
+    handles = [Line2D([], [], color=s.colour, label=s.label) for s in series]
+    handles += [Line2D([], [], color="black", ls=INSTANT_STYLES[i % len(INSTANT_STYLES)], label=f"t{i}")
+                for i in sorted(instants)]
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4, fontsize=7)
     fig.tight_layout()
     return png(fig)
 
 
-def _error_column(table: pd.DataFrame) -> str | None:
+def _axis_label(column: Column) -> str:
+    """``label [unit]`` and which way is better."""
+    better = {"higher": " (higher is better)", "lower": " (lower is better)"}.get(column.better, "")
+    return column.heading + better
+
+
+def diagnostic_column(table: pd.DataFrame) -> str | None:
     """``loss`` (neural fields) or ``residual`` (classical methods), whichever the history has."""
     return next((c for c in ("loss", "residual") if c in table and table[c].notna().any()), None)
+
+
+@dataclass(frozen=True)
+class Point:
+    """One job of the time-against-quality figure: wall time (s) and its values by column name."""
+
+    label: str
+    dataset: str
+    colour: str
+    baseline: bool
+    wall_s: float
+    values: Mapping[str, float]
+
+
+def time_quality(points: Sequence[Point], time_column: Column, columns: Sequence[Column]) -> bytes:
+    """Wall time (log axis) against each of ``columns``, one panel each: colour per method, marker per
+    dataset, baselines hollow, each point labelled when there are at most :data:`LABELLED_POINTS`. A point
+    without a finite value is left out of that panel; a y axis spanning more than a factor 10 of positive
+    values is logarithmic."""
+    datasets = list(dict.fromkeys(p.dataset for p in points))
+    markers = {d: DATASET_MARKERS[i % len(DATASET_MARKERS)] for i, d in enumerate(datasets)}
+    fig = Figure(figsize=(5.6 * len(columns) + 2.0, 4.2))
+    axes = fig.subplots(1, len(columns), squeeze=False)[0]
+    for ax, column in zip(axes, columns):
+        shown = [p for p in points if math.isfinite(p.values.get(column.name, math.nan))
+                 and math.isfinite(p.wall_s) and p.wall_s > 0]
+        for p in shown:
+            ax.scatter(p.wall_s, p.values[column.name], s=60, marker=markers[p.dataset], linewidths=1.6,
+                       facecolors="none" if p.baseline else p.colour, edgecolors=p.colour, zorder=3)
+            if len(points) <= LABELLED_POINTS:
+                ax.annotate(p.label, (p.wall_s, p.values[column.name]), xytext=(5, 4), textcoords="offset points",
+                            fontsize=7, color=p.colour)
+        values = np.array([p.values[column.name] for p in shown])
+        if len(values) and values.min() > 0 and values.max() / values.min() > 10:
+            ax.set_yscale("log")
+            _log_axis(ax.yaxis)
+        ax.set_xscale("log")
+        _log_axis(ax.xaxis)
+        ax.margins(0.12)
+        ax.set_xlabel(_axis_label(time_column), fontsize=8)
+        ax.set_ylabel(_axis_label(column), fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3, which="both")
+    handles = []
+    for label, colour, baseline in dict.fromkeys((p.label, p.colour, p.baseline) for p in points):
+        handles.append(Line2D([], [], ls="", marker="o", ms=7, mew=1.6, color=colour,
+                              markerfacecolor="none" if baseline else colour,
+                              label=f"{label} (baseline)" if baseline else label))
+    handles += [Line2D([], [], ls="", marker=markers[d], ms=7, color="grey", label=f"dataset {d}") for d in datasets]
+    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7,
+               title="hollow: baseline (the floor)", title_fontsize=7)
+    fig.tight_layout()
+    return png(fig)
 
 
 def velocity(series: Sequence[Series], truth_volume: pd.DataFrame | None, analytic: pd.DataFrame | None,

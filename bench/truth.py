@@ -24,17 +24,24 @@ class Truth:
     """Ground truth of one dataset on its eval grid.
 
     ``volumes`` is (n_instants, nz, ny, nx) or None (a real recording);
-    ``beamlets`` are the tagged lines at t₀; ``displacement_um(points (N, 3)
-    µm) -> (N, 3) µm`` moves points at t₀ to t₁ through the dataset's own flow,
-    when known.
+    ``beamlets`` are the tagged lines at t₀; ``flow_map(points (N, 3) µm, i,
+    j) -> (N, 3) µm`` carries points at instant i to instant j through the
+    dataset's own flow, when known.
     """
 
     volumes: np.ndarray | None
     beamlets: tuple[Beamlet, ...] = ()
-    displacement_um: Callable[[np.ndarray], np.ndarray] | None = None
+    flow_map: Callable[[np.ndarray, int, int], np.ndarray] | None = None
     z_range_um: tuple[float, float] | None = None
     """z extent of the beamlets at t₀, µm (None: through the whole volume)."""
     _masks: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def displacement_um(self, points_um: np.ndarray, i: int = 0, j: int = 1) -> np.ndarray:
+        """Displacement (N, 3) µm from instant ``i`` to ``j`` of points (N, 3) µm at instant ``i``."""
+        if self.flow_map is None:
+            raise ValueError("this truth has no flow map (a real recording): no true displacement")
+        points = np.asarray(points_um, dtype=np.float64)
+        return self.flow_map(points, i, j) - points
 
     @property
     def fwhm_um(self) -> float:

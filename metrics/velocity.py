@@ -2,8 +2,8 @@
 
 Computed on the reconstruction and on the ground-truth volumes themselves:
 the latter is the floor that correlation alone allows on this eval grid.
-Errors are % of the maximum true streamwise velocity, counted on the slices
-where the truth has a beamlet.
+Between every pair of consecutive instants; errors are % of the maximum true
+streamwise velocity, counted on the slices where the truth has a beamlet.
 """
 
 from __future__ import annotations
@@ -40,18 +40,31 @@ class Velocity(Metric):
     outputs = _columns("", "", True) + _columns("truth_", " of the truth", False)
 
     def compute_pair(self, volumes: np.ndarray, scoring) -> tuple[dict[str, float], pd.DataFrame]:
+        """Errors over every pair of consecutive instants together; the table has a ``pair`` column (i of i → i+1)."""
         problem, truth = scoring.problem, scoring.truth
-        if problem.n_instants < 2 or not truth.beamlets or truth.displacement_um is None:
+        if problem.n_instants < 2 or not truth.beamlets or truth.flow_map is None:
             return {}, pd.DataFrame()
         values: dict[str, float] = {}
         tables = []
         for source, stack in (("recon", volumes), ("truth", truth.volumes)):
             if stack is None:
                 continue
-            table = beamlet_displacements(stack[0], stack[1], problem.eval_grid, truth.beamlets, problem.dt_s,
-                                          self.params, truth.displacement_um,
-                                          truth_t0=None if truth.volumes is None else truth.volumes[0])
+            pairs = [self._pair(stack, i, problem, truth).assign(pair=i) for i in range(problem.n_instants - 1)]
+            table = pd.concat(pairs, ignore_index=True)
             prefix = "" if source == "recon" else "truth_"
             values.update({prefix + k: v for k, v in velocity_errors(table).items()})
             tables.append(table.assign(source=source))
         return values, pd.concat(tables, ignore_index=True)
+
+    def _pair(self, stack: np.ndarray, i: int, problem, truth) -> pd.DataFrame:
+        """Slice-wise displacements from instant i to i + 1, windows at the beamlets' t₀ positions."""
+        times = problem.times_s
+
+        def true_step(points_um: np.ndarray) -> np.ndarray:
+            """Displacement i → i+1 of the beamlet centre at each depth (its t₀ position moved to instant i in x, y)."""
+            at_i = points_um + truth.displacement_um(points_um, 0, i) * np.array([1.0, 1.0, 0.0]) if i else points_um
+            return truth.displacement_um(at_i, i, i + 1)
+
+        return beamlet_displacements(stack[i], stack[i + 1], problem.eval_grid, truth.beamlets,
+                                     float(times[i + 1] - times[i]), self.params, true_step,
+                                     truth_t0=None if truth.volumes is None else truth.volumes[i])

@@ -35,7 +35,7 @@ def case() -> tuple[Problem, Truth]:
     truth = np.stack([_volume(0.0), _volume(0.2)])
     images = np.stack([projector.forward(v) for v in truth])
     problem = Problem("sheared", GEOMETRY, images, np.array([0.0, 0.1]), GRID)
-    return problem, Truth(truth, BEAMLETS, lambda p: np.stack([0.2 * p[:, 2], 0 * p[:, 2], 0 * p[:, 2]], axis=1))
+    return problem, Truth(truth, BEAMLETS, lambda p, i, j: p + (j - i) * np.stack([0.2 * p[:, 2], 0 * p[:, 2], 0 * p[:, 2]], axis=1))
 
 
 def _method(name: str, **overrides):

@@ -53,7 +53,7 @@ def beamlet_volume(grid: EvalGrid, beamlets: tuple[Beamlet, ...], shift_x_um: fl
 
 
 def scoring_of(recon: np.ndarray, truth: np.ndarray, beamlets: tuple[Beamlet, ...] = (),
-               displacement=None, z_range_um=None) -> Scoring:
+               flow_map=None, z_range_um=None) -> Scoring:
     """What a metric sees when the engine scores ``recon`` against ``truth`` (volumes or stacks of them),
     on an eval grid of their shape over the default box."""
     recon, truth = np.asarray(recon), np.asarray(truth)
@@ -64,7 +64,7 @@ def scoring_of(recon: np.ndarray, truth: np.ndarray, beamlets: tuple[Beamlet, ..
     n = len(geometry.view_numbers)
     images = np.zeros((truth.shape[0], n, geometry.ei_size_px, geometry.ei_size_px), np.float32)
     problem = Problem("test", geometry, images, np.arange(truth.shape[0]) * 0.1, grid)
-    return Scoring(problem, Truth(truth, beamlets, displacement, z_range_um), recon)
+    return Scoring(problem, Truth(truth, beamlets, flow_map, z_range_um), recon)
 
 
 # DESIGN.md §3: 3 × 2 beamlets, 500 µm apart, FWHM 90 µm.
@@ -236,7 +236,7 @@ def test_fwhm_metric_follows_the_true_displacement_at_t1():
     grid = EvalGrid((9, 32, 256))  # dx = 6 µm
     shift = 250.0  # beyond the ±135 µm search window around the t0 centre
     truth = np.stack([beamlet_volume(grid, BEAMLETS), beamlet_volume(grid, BEAMLETS, shift_x_um=shift)])
-    scoring = scoring_of(truth, truth, BEAMLETS, lambda points: np.tile([shift, 0.0, 0.0], (len(points), 1)))
+    scoring = scoring_of(truth, truth, BEAMLETS, lambda points, i, j: points + (j - i) * np.array([shift, 0.0, 0.0]))
     values = load_metric("fwhm")().compute(truth[1], scoring, 1)
     assert values["fwhm_truth_um_z0"] == pytest.approx(90.0, abs=1.0)
     assert values["fwhm_um_z700"] == pytest.approx(90.0, abs=1.0)

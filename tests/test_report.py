@@ -1,8 +1,11 @@
-"""The HTML report of real run folders: sections, embedded figures, escaping, failures, missing truth, sweeps."""
+"""The HTML report of real run folders: leaderboard, time-quality figure, sections, embedded figures, escaping,
+failures and metric warnings, missing truth, a plug-in's declared column, sweeps."""
 
 from __future__ import annotations
 
+import ast
 import base64
+import inspect
 import io
 import json
 import math
@@ -18,23 +21,26 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import cli
+from bench import cli, report, report_figures
 from bench import registry as plugin_registry
 from bench.beamlets import BeamletArray
+from bench.columns import ENGINE_COLUMNS, Column
 from bench.errors import BenchError
 from bench.geometry import FIMicGeometry
 from bench.problem import Beamlet, EvalGrid, Problem
 from bench.report import cli_report, find_run, list_runs, write_report
 from bench.results import ResultStore
 from bench.runner import make_plan, run
+from bench.truth import Truth
 
 ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 HTML_NAME = 'blur<i>&amp;"'  # a method name full of HTML
 ERROR = "diverged <img src=x onerror=alert(1)> at iteration 3"
+PLUGIN_LABEL = "sparkle peak of the test double"  # the label a plug-in metric declares
 
-METHODS = f'''
+METHODS = f"""
 import numpy as np
 import pandas as pd
 from scipy.ndimage import gaussian_filter
@@ -43,42 +49,55 @@ from bench.plugins import Method
 from bench.problem import Reconstruction
 
 
-def _history(error_column, problem):
-    """Four iterations per instant; the in-run SSIM only where there is a ground truth."""
-    iterations = np.arange(4)
-    history = pd.DataFrame({{"instant": np.repeat([0, 1], 4), "iteration": np.tile(iterations, 2),
-                            "wall_s": np.tile(0.01 * iterations, 2), error_column: np.tile(0.5 ** iterations, 2)}})
-    if problem.ground_truth is not None:
-        history["ssim"] = np.tile([np.nan, 0.5, 0.7, 0.9], 2)
-    return history
+def _reconstruct(problem, monitor, final_sigma, error_column):
+    \"\"\"Iterates blurred less and less down to ``final_sigma`` voxels, each reported to the monitor, and the
+    method's own diagnostic falling by half an iteration.\"\"\"
+    truth = problem.meta["volumes"]
+    iterates = [gaussian_filter(3.0 * truth, (0, s, s, s)) for s in (final_sigma + 2.0, final_sigma + 1.0, final_sigma)]
+    for iteration, volumes in enumerate(iterates):
+        if monitor is not None:
+            monitor(iteration, volumes)
+    iterations = np.arange(len(iterates))
+    history = pd.DataFrame({{"instant": np.repeat([0, 1], len(iterates)), "iteration": np.tile(iterations, 2),
+                            "wall_s": np.tile(0.01 * (iterations + 1), 2),
+                            error_column: np.tile(0.5 ** iterations, 2)}})
+    return Reconstruction(iterates[-1].astype(np.float32), history, iterations=len(iterates) - 1)
 
 
 class Exact(Method):
     name = "exact"
-    description = "3 × the ground truth (test double)"
+    description = "3 × the ground truth in the end (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
-        return Reconstruction(3.0 * problem.meta["volumes"], _history("residual", problem), iterations=3)
+    def reconstruct(self, problem, *, progress=None, monitor=None):
+        return _reconstruct(problem, monitor, 0.0, "residual")
 
 
 class Blur(Method):
     name = {HTML_NAME!r}
-    description = "blurred ground truth (test double)"
+    description = "blurred ground truth: worse than the baseline (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
-        blurred = gaussian_filter(problem.meta["volumes"], (0, 1.0, 1.5, 1.5))
-        return Reconstruction(blurred.astype(np.float32), _history("loss", problem), iterations=3)
+    def reconstruct(self, problem, *, progress=None, monitor=None):
+        return _reconstruct(problem, monitor, 1.5, "loss")
+
+
+class Floor(Method):
+    name = "floor"
+    description = "slightly blurred ground truth, a baseline (test double)"
+    baseline = True
+
+    def reconstruct(self, problem, *, progress=None, monitor=None):
+        return _reconstruct(problem, monitor, 0.5, "residual")
 
 
 class Broken(Method):
     name = "broken"
     description = "raises (test double)"
 
-    def reconstruct(self, problem, *, progress=None):
+    def reconstruct(self, problem, *, progress=None, monitor=None):
         raise RuntimeError({ERROR!r})
-'''
+"""
 
-DATASETS = '''
+DATASETS = """
 from bench.plugins import Dataset
 
 
@@ -90,7 +109,30 @@ class Tiny(Dataset):
 class Blind(Dataset):
     name = "blind"
     description = "the same images without ground truth (test double)"
-'''
+"""
+
+PLUGIN_METRICS = f"""
+from bench.columns import Column
+from bench.plugins import Metric
+
+
+class Sparkle(Metric):
+    name = "sparkle"
+    description = "peak of the reconstruction (test double)"
+    outputs = (Column("sparkle_peak", {PLUGIN_LABEL!r}, "", "higher", headline=True, digits=".3f"),)
+
+    def compute(self, volume, scoring, instant):
+        return {{"sparkle_peak": float(volume.max())}}
+
+
+class Faulty(Metric):
+    name = "faulty"
+    description = "raises (test double)"
+    outputs = (Column("faulty_value", "faulty value"),)
+
+    def compute(self, volume, scoring, instant):
+        raise ZeroDivisionError("the faulty metric divides by zero")
+"""
 
 GRID = EvalGrid((16, 32, 32))
 BEAMLETS = tuple(Beamlet(x, y) for y in (-250.0, 250.0) for x in (-500.0, 0.0, 500.0))
@@ -105,7 +147,7 @@ def beamlet_volumes() -> np.ndarray:
 
 
 class FakeStore:
-    """``ensure_dataset`` / ``load_problem`` without files; ``blind`` has no ground truth, and the test
+    """``ensure_dataset`` / ``load_case`` without files; ``blind`` has no ground-truth volumes, and the test
     methods find the beamlet volumes in ``problem.meta`` either way."""
 
     def ensure_dataset(self, name, *, root, overrides, profile, progress):
@@ -113,33 +155,36 @@ class FakeStore:
         path.mkdir(parents=True, exist_ok=True)
         return path
 
-    def load_problem(self, path, *, views, binning):
+    def load_case(self, path, *, views, binning):
         geometry = FIMicGeometry.default().subset(views).binned(binning)
         images = np.zeros((2, len(geometry.view_numbers), geometry.ei_size_px, geometry.ei_size_px), np.float32)
         volumes = beamlet_volumes()  # what the test methods reconstruct from
-        truth = volumes if Path(path).name == "tiny" else None
-        return Problem(Path(path).name, geometry, images, np.array([0.0, 0.1]), GRID, truth, BEAMLETS,
-                       meta={"volumes": volumes},
-                       true_displacement_um=lambda p: np.tile([SHIFT_UM, 0.0, 0.0], (len(p), 1)))
+        problem = Problem(Path(path).name, geometry, images, np.array([0.0, 0.1]), GRID, meta={"volumes": volumes})
+        truth = Truth(volumes if Path(path).name == "tiny" else None, BEAMLETS,
+                      lambda p, i, j: p + (j - i) * np.array([SHIFT_UM, 0.0, 0.0]))
+        return problem, truth
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
-    """A results folder with a run on ``tiny`` (three methods, one failing) and one on ``blind``."""
-    folder = tmp_path_factory.mktemp("plugins")
+    """A results folder with a run on ``tiny`` (three methods, one failing, and a baseline) and one on
+    ``blind``; the metrics are the repository's and those of a second plug-in folder."""
+    folder, extra = tmp_path_factory.mktemp("plugins"), tmp_path_factory.mktemp("extra")
     for kind in ("methods", "datasets"):
         (folder / kind).mkdir()
     (folder / "methods" / "fakes.py").write_text(textwrap.dedent(METHODS))
     (folder / "datasets" / "tiny.py").write_text(textwrap.dedent(DATASETS))
     shutil.copytree(ROOT / "metrics", folder / "metrics", ignore=shutil.ignore_patterns("__pycache__"))
-    registry = plugin_registry.discover([folder], use_entry_points=False)
+    (extra / "metrics").mkdir()
+    (extra / "metrics" / "sparkle.py").write_text(textwrap.dedent(PLUGIN_METRICS))
+    registry = plugin_registry.discover([folder, extra], use_entry_points=False)
     assert registry.problems == []
     root = tmp_path_factory.mktemp("results")
     store = FakeStore()
-    for methods, dataset in ((f"exact,{HTML_NAME},broken", "tiny"), (f"exact,{HTML_NAME}", "blind")):
+    for methods, dataset in ((f"exact,{HTML_NAME},floor,broken", "tiny"), (f"exact,{HTML_NAME}", "blind")):
         plan = make_plan(registry, methods=methods, datasets=dataset)
         run(plan, out=root, data_root=root.parent / "data", progress=False,
-            ensure_dataset=store.ensure_dataset, load_problem=store.load_problem)
+            ensure_dataset=store.ensure_dataset, load_case=store.load_case)
     return root
 
 
@@ -148,13 +193,29 @@ def run_of(results: Path, dataset: str) -> Path:
 
 
 @pytest.fixture(scope="module")
-def report(results, tmp_path_factory) -> tuple[Path, str]:
+def report_page(results, tmp_path_factory) -> tuple[Path, str]:
     path = write_report(run_of(results, "tiny"), tmp_path_factory.mktemp("report") / "index.html")
     return path, path.read_text(encoding="utf-8")
 
 
+@pytest.fixture(scope="module")
+def blind_page(results, tmp_path_factory) -> str:
+    return write_report(run_of(results, "blind"), tmp_path_factory.mktemp("blind") / "blind.html").read_text()
+
+
+@pytest.fixture(scope="module")
+def declared(results) -> dict[str, Column]:
+    """The columns the ``tiny`` run declared, by name."""
+    return {c.name: c for c in ResultStore(run_of(results, "tiny")).read_columns()}
+
+
 def sections(text: str) -> list[str]:
     return re.findall(r'<section class="([a-z]+)"', text)
+
+
+def section(text: str, kind: str) -> str:
+    """The body of the first section of class ``kind`` (up to the next section)."""
+    return re.split(r"<section ", text.split(f'<section class="{kind}"', 1)[1], maxsplit=1)[0]
 
 
 def images(text: str) -> list[str]:
@@ -167,104 +228,197 @@ def decoded_png(src: str) -> np.ndarray:
     return matplotlib.image.imread(io.BytesIO(base64.b64decode(src[len(prefix):])), format="png")
 
 
-def row_of(text: str, section: str, label: str) -> str:
-    """The table row of job ``label`` (escaped text) in the first section of class ``section``."""
-    body = text.split(f'<section class="{section}"', 1)[1].split("</section>", 1)[0]
-    return next(r for r in re.findall(r"<tr[^>]*>.*?</tr>", body) if f"</span>{label}</span></td>" in r)
+def row_of(text: str, kind: str, label: str) -> str:
+    """The table row of job ``label`` (escaped text) in the first section of class ``kind``."""
+    return next(r for r in re.findall(r"<tr[^>]*>.*?</tr>", section(text, kind)) if f"</span>{label}</span>" in r)
 
 
-# ------------------------------------------------------------------ a run with ground truth
-def test_every_section_is_there_once_per_instant(report):
-    _, text = report
-    found = sections(text)
-    for kind in ("metrics", "slices", "profiles", "isosurfaces"):
-        assert found.count(kind) == 2, kind  # two instants
-    for kind in ("dataset", "convergence", "velocity", "failed", "metadata"):
-        assert found.count(kind) == 1, kind
-    assert "study" not in found
-
-
-def test_the_page_is_self_contained(report):
-    _, text = report
-    assert not re.search(r"https?://", text)
-    assert "<script" not in text.lower() and "<link" not in text.lower()
-    sources = images(text)
-    # slices and isosurfaces at two instants, profiles at two, convergence, velocity
-    assert len(sources) == 8
-    for src in sources:
-        picture = decoded_png(src)
-        assert picture.ndim == 3 and min(picture.shape[:2]) > 100
-        assert picture[..., :3].std() > 0.05  # not a blank image
-
-
-def test_names_and_errors_are_escaped(report):
-    _, text = report
-    assert HTML_NAME not in text and "<i>" not in text
-    assert html_escaped(HTML_NAME) in text
-    assert "<img src=x" not in text and html_escaped(ERROR) in text
+def cells_of(text: str, kind: str, label: str) -> dict[str, str]:
+    """The cells (class and content) of job ``label``'s row in section ``kind``, by column heading."""
+    body = section(text, kind)
+    headings = [h.replace("&amp;", "&") for h in re.findall(r"<th>(.*?)</th>", body.split("</thead>", 1)[0])]
+    cells = re.findall(r"<td([^>]*)>(.*?)</td>", row_of(text, kind, label))
+    return {h: f"{attributes}|{content}" for h, (attributes, content) in zip(headings, cells)}
 
 
 def html_escaped(value: str) -> str:
     return value.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace('"', "&quot;")
 
 
-def test_a_failed_job_shows_its_error_and_traceback(report):
-    _, text = report
-    failed = text.split('<section class="failed"', 1)[1].split("</section>", 1)[0]
+# ------------------------------------------------------------------ a run with ground truth
+def test_the_report_opens_with_the_leaderboard_then_every_section(report_page):
+    _, text = report_page
+    found = sections(text)
+    assert found[:2] == ["leaderboard", "timequality"]
+    assert text.index('<section class="leaderboard"') < text.index("<nav>")  # before the contents, too
+    for kind in ("metrics", "slices", "profiles", "isosurfaces"):
+        assert found.count(kind) == 2, kind  # two instants
+    for kind in ("leaderboard", "timequality", "dataset", "cost", "convergence", "velocity", "failed", "warnings",
+                 "metadata"):
+        assert found.count(kind) == 1, kind
+    assert "study" not in found
+
+
+def test_the_leaderboard_has_the_headline_columns_best_and_floor(report_page, declared, results):
+    _, text = report_page
+    board = section(text, "leaderboard")
+    table = pd.read_parquet(run_of(results, "tiny") / "results.parquet")
+    headline = [c for c in declared.values() if c.headline and table[c.name].notna().any()]
+    assert len(headline) >= 6
+    for column in headline:
+        assert f"<th>{html_escaped(column.heading)}</th>" in board, column.name
+    assert "broken" not in re.sub(r"<p>.*?</p>", "", board.split("</table>", 1)[0])  # failed jobs are not ranked
+    assert "1 job(s) failed" in board and 'href="#failed"' in board
+    exact, blur, floor = (cells_of(text, "leaderboard", label) for label in ("exact", html_escaped(HTML_NAME), "floor"))
+    mask_ssim, mask_nrmse = declared["mask_ssim"].heading, declared["mask_nrmse"].heading
+    # 3 × the truth is the truth after normalisation: the best real method, SSIM 1.
+    assert exact[mask_ssim].startswith(' class="best"|1') and exact[mask_nrmse].startswith(' class="best"|')
+    # The baseline is marked as the floor and never the best; the blurred method does not beat it.
+    assert 'class="baseline"' in row_of(text, "leaderboard", "floor") and "(baseline)" in floor["method"]
+    assert all("best" not in cell.split("|")[0] for cell in floor.values())
+    for heading in (mask_ssim, mask_nrmse):
+        assert "floor" in blur[heading] and 'class="flag"' in blur[heading], heading
+        assert "floor" not in exact[heading], heading
+    assert "does not beat the best baseline" in board  # the legend sentence
+
+
+def test_the_time_quality_figure_stands_beside_the_leaderboard(report_page, declared):
+    _, text = report_page
+    figure = section(text, "timequality")
+    alt = re.search(r'<img alt="(Time against quality[^"]*)"', figure).group(1)
+    assert declared["wall_s"].label in alt and declared["velocity_rms_pct"].label in alt
+    assert declared["mask_nrmse"].label in alt
+    picture = decoded_png(images(figure)[0])
+    assert picture.shape[1] > 2 * picture.shape[0] and picture[..., :3].std() > 0.05  # two panels, drawn
+
+
+def test_a_plugin_metric_column_appears_by_its_declaration(report_page):
+    _, text = report_page
+    heading = f"<th>{PLUGIN_LABEL}</th>"
+    assert heading in section(text, "leaderboard") and heading in section(text, "metrics")
+    assert "sparkle" not in inspect.getsource(report)
+
+
+def test_the_report_names_no_metric_outside_its_figure_names(declared):
+    """Tables render the declarations: the only result names in bench/report.py are FIGURE_NAMES'."""
+    tree = ast.parse(inspect.getsource(report))
+    figure_names = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "FigureNames")
+    inside = {id(n) for n in ast.walk(figure_names)}
+    literals = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+                and id(n) not in inside}
+    names = set(declared) - {c.name for c in ENGINE_COLUMNS}
+    assert not {name for name in names if any(re.search(rf"\b{re.escape(name)}\b", s) for s in literals)}
+
+
+def test_every_method_keeps_one_colour(report_page, blind_page):
+    assert report_figures.method_colour("rld") == report_figures.METHOD_COLOURS["rld"]
+    assert len(set(report_figures.METHOD_COLOURS.values())) == len(report_figures.METHOD_COLOURS)
+    colour = report_figures.method_colour("exact")
+    assert re.fullmatch(r"#[0-9a-f]{6}", colour) and colour == report_figures.method_colour("exact")
+    assert report_figures.method_colour("exact") != report_figures.method_colour("floor")
+    _, text = report_page
+    for page in (text, blind_page):
+        swatches = set(re.findall(r'background:(#[0-9a-f]{6})"></span>exact<', page))
+        assert swatches == {colour}
+
+
+def test_the_page_is_self_contained(report_page):
+    _, text = report_page
+    assert not re.search(r"https?://", text)
+    assert "<script" not in text.lower() and "<link" not in text.lower()
+    sources = images(text)
+    # time-quality; slices, profiles and isosurfaces at two instants; convergence; velocity
+    assert len(sources) == 9
+    for src in sources:
+        picture = decoded_png(src)
+        assert picture.ndim == 3 and min(picture.shape[:2]) > 100
+        assert picture[..., :3].std() > 0.05  # not a blank image
+
+
+def test_names_and_errors_are_escaped(report_page):
+    _, text = report_page
+    assert HTML_NAME not in text and "<i>" not in text
+    assert html_escaped(HTML_NAME) in text
+    assert "<img src=x" not in text and html_escaped(ERROR) in text
+
+
+def test_failed_jobs_and_metric_warnings_are_listed(report_page):
+    _, text = report_page
+    failed = section(text, "failed")
     assert "<strong>broken</strong> on tiny" in failed
     assert html_escaped(f"RuntimeError: {ERROR}") in failed
     assert "<summary>traceback</summary>" in failed and "Traceback (most recent call last)" in failed
     assert 'href="#failed">failed</a>' in row_of(text, "metrics", "broken")
+    warnings = section(text, "warnings")
+    for label in ("exact", html_escaped(HTML_NAME), "floor"):
+        assert f"<strong>{label}</strong> on tiny: <code>metric faulty (" in warnings
+    assert "ZeroDivisionError: the faulty metric divides by zero" in warnings and "sparkle.py" in warnings
+    assert "3 metric warning(s)" in section(text, "leaderboard")
 
 
-def test_the_best_values_are_marked(report, results):
-    _, text = report
-    exact = row_of(text, "metrics", "exact")
-    blurred = row_of(text, "metrics", html_escaped(HTML_NAME))
-    # 3 × the truth is the truth after normalisation: SSIM 1 and the smallest errors.
-    assert '<td class="best">1.0000</td>' in exact
-    assert exact.count('class="best"') >= 4 and "1.0000" not in blurred
-    # The ground-truth row shows the truth's FWHM, and the exact method's equals it.
+def test_the_tables_take_columns_formats_and_best_from_the_declarations(report_page, declared, results):
+    _, text = report_page
     table = pd.read_parquet(run_of(results, "tiny") / "results.parquet")
-    truth_fwhm = table[table["instant"] == 0]["fwhm_truth_um_z0"].dropna().median()
-    assert abs(truth_fwhm - 90.0) < 10.0
-    truth_row = text.split('<tr class="truth">', 1)[1].split("</tr>", 1)[0]
-    assert f"<td>{truth_fwhm:.1f}</td>" in truth_row
-    assert f'<td class="best">{truth_fwhm:.1f}</td>' in exact
+    exact = table[(table["method"] == "exact") & (table["instant"] == 0)].iloc[0]
+    metrics, cost = cells_of(text, "metrics", "exact"), cells_of(text, "cost", "exact")
+    for name, cells in (("mask_ssim", metrics), ("psnr_db", metrics), ("ghost_fraction", metrics),
+                        ("iterations", cost), ("peak_mem_mb", cost)):
+        column = declared[name]
+        assert cells[column.heading].endswith("|" + column.text(exact[name])), name
+    assert "best" in metrics[declared["mask_ssim"].heading]
+    assert "best" not in cost[declared["iterations"].heading]  # a column without a better direction
+    for name in ("velocity_rms_pct", "wall_s"):
+        assert declared[name].heading not in re.findall(r"<th>(.*?)</th>", section(text, "metrics")), name
 
 
-def test_velocity_errors_come_from_the_stored_results(report, results):
-    _, text = report
+def test_velocity_errors_come_from_the_stored_results(report_page, declared, results):
+    _, text = report_page
     table = pd.read_parquet(run_of(results, "tiny") / "results.parquet")
     exact = table[table["method"] == "exact"].iloc[0]
-    row = row_of(text, "velocity", "exact")
-    assert f"{exact['velocity_rms_pct']:.2f}" in row
-    # The exact reconstruction correlates like the truth: same error as the floor.
-    floor = text.split('<section class="velocity"', 1)[1].split('<tr class="truth">', 1)[1].split("</tr>", 1)[0]
-    assert f"{exact['truth_velocity_rms_pct']:.2f}" in floor
+    column = declared["velocity_rms_pct"]
+    assert cells_of(text, "velocity", "exact")[column.heading].endswith("|" + column.text(exact[column.name]))
+    # The ground-truth row holds the truth_ columns: the exact reconstruction correlates like the truth.
+    floor = section(text, "velocity").split('<tr class="truth">', 1)[1].split("</tr>", 1)[0]
+    assert f"<td>{column.text(exact['truth_velocity_rms_pct'])}</td>" in floor
     assert exact["velocity_rms_pct"] == pytest.approx(exact["truth_velocity_rms_pct"], abs=0.01)
+    assert "truth_velocity" not in section(text, "velocity") and "of the truth" not in section(text, "velocity")
+
+
+def test_the_convergence_plots_the_engine_scores(report_page, results):
+    _, text = report_page
+    body = section(text, "convergence")
+    assert "min-max" not in body and "same normalisation" in body and len(images(body)) == 1
+    history = pd.read_parquet(next((run_of(results, "tiny") / "artifacts").glob("exact-*")) / "history.parquet")
+    assert {"mask_ssim", "residual", "wall_s"} <= set(history)  # what the figure draws
 
 
 # ------------------------------------------------------------------ a run without ground truth
-def test_a_run_without_ground_truth_omits_what_needs_it(results, tmp_path):
-    text = write_report(run_of(results, "blind"), tmp_path / "blind.html").read_text()
+def test_a_run_without_ground_truth_omits_what_needs_it(blind_page):
+    text = blind_page
     notes = re.findall(r'<p class="note">(.*?)</p>', text)
-    assert any("No quality metrics" in n for n in notes)
+    assert sum("No per-instant metrics" in n for n in notes) == 2
     assert sum("No ground truth in this run" in n for n in notes) == 6  # slices, isosurfaces, profiles × 2 instants
-    assert any("No in-run volume SSIM" in n for n in notes)
+    assert len(images(section(text, "convergence"))) == 1  # the velocity metric needs no truth volumes
     assert any("correlation floor" in n for n in notes)
-    assert "SSIM</th>" not in text and "ground truth</td>" not in text
-    assert sections(text).count("slices") == 2 and len(images(text)) == 8
+    assert "ground truth</td>" not in text and PLUGIN_LABEL not in text
+    assert sections(text)[:2] == ["leaderboard", "timequality"] and len(images(section(text, "timequality"))) == 1
+    assert sections(text).count("slices") == 2 and len(images(text)) == 9
     assert not re.search(r"https?://", text)
 
 
 # ------------------------------------------------------------------ sweeps
+SWEEP_COLUMNS = [*ENGINE_COLUMNS, Column("ssim", "SSIM (volume)", better="higher")]
+
+
 def write_sweep(root: Path, name: str, study: dict, points: list[tuple[str, dict, float | None]]) -> Path:
-    """A sweep folder as bench.sweep writes it, with hand-made rows (``ssim`` None: a failed point)."""
+    """A sweep folder as bench.sweep writes it, with hand-made rows and declared columns (``ssim`` None: a
+    failed point)."""
     store = ResultStore.open(root / f"study-{name}", inputs={"study": study, "profile": "quick"})
     for k, (method, labels, ssim) in enumerate(points):
         key = f"{method}-tiny-{k:04d}"
         failed = ssim is None
+        store.write_artifacts(key, volumes=None, truth=None, grid=GRID, times_s=np.array([0.0, 0.1]),
+                              columns=[c.to_dict() for c in SWEEP_COLUMNS])
         rows = [{"run_id": f"study-{name}", "job_key": key, "method": method, "params": "{}", "dataset": "tiny",
                  "dataset_params": "{}", "instant": i, "t_s": 0.1 * i,
                  "ssim": math.nan if failed else ssim - 0.01 * (1 - i), "status": "failed" if failed else "ok",
@@ -283,7 +437,9 @@ def test_a_grid_sweep_has_its_table_heat_map_and_times(tmp_path):
               for levels in (16, 4, 8) for features in (2, 1)]
     points.append(("hash", {"hash.levels": 20, "hash.features": 8}, None))
     text = write_report(write_sweep(tmp_path, "levels_features", study, points), tmp_path / "s.html").read_text()
-    assert sections(text)[0] == "study" and "Study: Levels × features" in text
+    assert sections(text)[:3] == ["leaderboard", "timequality", "study"] and "Study: Levels × features" in text
+    ranked = re.findall(r"</span>(hash\[[^<]*)</span>", section(text, "leaderboard"))
+    assert ranked == [f"hash[levels={n},features={f}]" for n in (4, 8, 16) for f in (1, 2)]  # by swept value
     body = text.split('<section class="study"', 1)[1].split("</section>", 1)[0]
     table = re.findall(r"<tr>(.*?)</tr>", body)
     assert [re.search(r"<td class=\"text\">(.*?)</td>", r).group(1) for r in table[1:]] == ["4", "8", "16"]
@@ -365,16 +521,37 @@ def chromium(page: Path, folder: Path) -> tuple[str, list[str], Path]:
 CONSOLE_MARKERS = ("CONSOLE", "Uncaught", "Refused to", "net::ERR", "Failed to load")
 
 
+def rendered_dom(page: Path, folder: Path) -> str:
+    """The page's DOM after Chromium loaded it."""
+    command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+               f"--user-data-dir={folder / (page.stem + '-dom-profile')}", "--dump-dom", page.as_uri()]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
+
+
+def has_colour(picture: np.ndarray, colour: str) -> bool:
+    """Whether a screenshot (floats in [0, 1]) holds pixels of ``colour`` (``#rrggbb``)."""
+    rgb = np.array([int(colour[i:i + 2], 16) for i in (1, 3, 5)]) / 255
+    return bool((np.abs(picture[..., :3] - rgb).max(axis=-1) < 1.5 / 255).sum() > 50)
+
+
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium) to load the page")
-def test_chromium_loads_the_page_without_errors_or_network(report, tmp_path):
+def test_chromium_loads_the_page_without_errors_or_network(report_page, tmp_path):
     control = tmp_path / "control.html"
     control.write_text('<!DOCTYPE html><html><body><img src="http://127.0.0.1:9/x.png"></body></html>')
     _, requested, _ = chromium(control, tmp_path)
     assert requested == ["http://127.0.0.1:9/x.png"]  # the check sees a page's request
-    path, _ = report
+    path, _ = report_page
     log, requested, screenshot = chromium(path, tmp_path)
     assert requested == []
     for marker in CONSOLE_MARKERS:
         assert marker not in log, [line for line in log.splitlines() if marker in line]
     picture = matplotlib.image.imread(screenshot)
     assert picture.shape[:2] == (2400, 1280) and picture[..., :3].std() > 0.05
+    # The leaderboard opens the rendered page: its best (green) and floor (red) cells are on the first screen.
+    dom = rendered_dom(path, tmp_path)
+    assert re.findall(r'<section class="([a-z]+)"', dom)[:2] == ["leaderboard", "timequality"]
+    assert re.search(r'<img alt="Time against quality[^"]*" src="data:image/png;base64,', dom)
+    first_screen = picture[:1200]
+    assert has_colour(first_screen, "#e3f5e1") and has_colour(first_screen, "#fde0dc")
