@@ -34,6 +34,8 @@ class Truth:
     flow_map: Callable[[np.ndarray, int, int], np.ndarray] | None = None
     z_range_um: tuple[float, float] | None = None
     """z extent of the beamlets at t₀, µm (None: through the whole volume)."""
+    crossings_um: np.ndarray | None = None
+    """(N, 3) µm: points where two beamlet families cross at t₀ (crossing layouts), point-like features."""
     _masks: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
 
     def displacement_um(self, points_um: np.ndarray, i: int = 0, j: int = 1) -> np.ndarray:
@@ -47,6 +49,21 @@ class Truth:
     def fwhm_um(self) -> float:
         """Mean nominal beamlet FWHM, µm (NaN without beamlets)."""
         return float(np.mean([b.fwhm_um for b in self.beamlets])) if self.beamlets else float("nan")
+
+    def point_features_um(self, grid: EvalGrid) -> np.ndarray:
+        """Point-like features at t₀, (N, 3) µm: the crossings and the beamlet ends lying inside the box by
+        more than two FWHMs (an end within that of a face, or a beamlet through the volume, has none)."""
+        points = [] if self.crossings_um is None else [np.asarray(self.crossings_um, dtype=float).reshape(-1, 3)]
+        if self.z_range_um is not None and self.beamlets:
+            (_, _), (_, _), (z_lo, z_hi) = grid.bounds_um
+            margin = 2 * self.fwhm_um
+            ends = [z for z in self.z_range_um if z_lo + margin < z < z_hi - margin]
+            centre = [getattr(b, "centre_um", None) for b in self.beamlets]
+            for b, at in zip(self.beamlets, centre):
+                for z in ends:
+                    x, y = at(z) if callable(at) else (b.x_um, b.y_um)
+                    points.append(np.array([[float(x), float(y), float(z)]]))
+        return np.concatenate(points) if points else np.zeros((0, 3))
 
     def beamlet_mask(self, instant: int, grid: EvalGrid) -> np.ndarray:
         """Voxels where the truth exceeds 10 % of its maximum, dilated by half a FWHM (bool, [z, y, x])."""

@@ -84,7 +84,7 @@ class CorrelationSettings:
                                  f"(got {self.min_peak_ratio}, {self.min_peak})")
 
 
-def _subvoxel_offset(minus: float, centre: float, plus: float) -> float:
+def subvoxel_offset(minus: float, centre: float, plus: float) -> float:
     """Peak offset in (−½, ½) from three samples: Gaussian fit, parabolic fallback."""
     if min(minus, centre, plus) > 0:
         lm, lc, lp = np.log(minus), np.log(centre), np.log(plus)
@@ -101,9 +101,9 @@ def _peak(corr: np.ndarray) -> tuple[int, int, float, float, bool]:
     on_border = row in (0, corr.shape[0] - 1) or col in (0, corr.shape[1] - 1)
     dy, dx = float(row), float(col)
     if 0 < row < corr.shape[0] - 1:
-        dy += _subvoxel_offset(corr[row - 1, col], corr[row, col], corr[row + 1, col])
+        dy += subvoxel_offset(corr[row - 1, col], corr[row, col], corr[row + 1, col])
     if 0 < col < corr.shape[1] - 1:
-        dx += _subvoxel_offset(corr[row, col - 1], corr[row, col], corr[row, col + 1])
+        dx += subvoxel_offset(corr[row, col - 1], corr[row, col], corr[row, col + 1])
     return row, col, dy, dx, on_border
 
 

@@ -325,3 +325,26 @@ def test_a_z_smear_of_finite_beamlets_reaches_the_volume_faces():
     smear = np.broadcast_to(truth.sum(axis=0), truth.shape).astype(np.float32)
     values = load_metric("elongation")().compute(smear, scoring_of(smear, truth, BEAMLETS, z_range_um=(-300, 300)), 0)
     assert values["axial_length_um"] == pytest.approx(1800.0)  # the box height: a lower bound
+
+
+def test_velocity_metric_scores_every_pair_of_consecutive_instants():
+    """Three instants of a Poiseuille-like shear: each pair's displacement is recovered against the flow map."""
+    grid = EvalGrid((16, 64, 64))  # 24 µm lateral voxels, like the quick grid
+    u_max, height, dt = 400.0, 1800.0, 0.1
+
+    def flow_map(points, i, j):
+        moved = np.array(points, dtype=float)
+        moved[:, 0] += u_max * (1 - (2 * moved[:, 2] / height) ** 2) * (j - i) * dt
+        return moved
+
+    z = grid.axis_um("z")
+    stack = []
+    for instant in range(3):
+        shift = u_max * (1 - (2 * z / height) ** 2) * instant * dt
+        stack.append(np.stack([beamlet_volume(EvalGrid((1, 64, 64)), BEAMLETS, s)[0] for s in shift]))
+    stack = np.stack(stack)
+    scoring = scoring_of(stack, stack, BEAMLETS, flow_map)
+    values, table = load_metric("velocity")().compute_pair(stack, scoring)
+    assert sorted(table["pair"].unique()) == [0, 1] and set(table["source"]) == {"recon", "truth"}
+    assert values["velocity_rejected_frac"] == 0 and values["velocity_rms_pct"] < 1.0
+    assert values["velocity_scored_slices"] == 2 * len(BEAMLETS) * grid.shape[0]
