@@ -93,6 +93,25 @@ class Scoring:
         return self.truth.beamlet_mask(instant, self.grid)
 
 
+def over_pairs_with_floor(volumes: np.ndarray, scoring: Scoring,
+                          pair_table: Callable[[np.ndarray, int], pd.DataFrame],
+                          errors: Callable[[pd.DataFrame], Mapping[str, float]]) -> tuple[dict[str, float], pd.DataFrame]:
+    """A pair metric's values on the reconstruction and, prefixed ``truth_``, on the truth itself (the floor of
+    the estimator): ``pair_table(stack, i)`` measures instant i → i + 1 of a stack, ``errors`` scores the
+    concatenated table of every consecutive pair. The returned table has ``pair`` and ``source`` columns."""
+    values: dict[str, float] = {}
+    tables = []
+    for source, stack in (("recon", volumes), ("truth", scoring.truth.volumes)):
+        if stack is None:
+            continue
+        table = pd.concat([pair_table(stack, i).assign(pair=i) for i in range(scoring.problem.n_instants - 1)],
+                          ignore_index=True)
+        prefix = "" if source == "recon" else "truth_"
+        values.update({prefix + k: v for k, v in errors(table).items()})
+        tables.append(table.assign(source=source))
+    return values, pd.concat(tables, ignore_index=True)
+
+
 @dataclass
 class Scores:
     """Values of one scored stack: per instant (instant and pair columns) and the metrics' tables."""

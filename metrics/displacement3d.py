@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from bench.columns import Column
+from bench.evaluation import over_pairs_with_floor
 from bench.features import FeatureSettings, feature_displacements, feature_errors
 from bench.plugins import Metric
 
@@ -43,18 +44,11 @@ class Displacement3D(Metric):
         nan = {c.name: float("nan") for c in self.outputs}
         if problem.n_instants < 2 or truth.flow_map is None or not len(features):
             return nan, pd.DataFrame()
-        values, tables = dict(nan), []
-        for source, stack in (("recon", volumes), ("truth", truth.volumes)):
-            if stack is None:
-                continue
-            pairs = []
-            for i in range(problem.n_instants - 1):
-                at_i = truth.flow_map(features, 0, i) if i else features
-                pairs.append(feature_displacements(stack[i], stack[i + 1], problem.eval_grid, at_i, truth.fwhm_um,
-                                                   self.params, lambda p, i=i: truth.displacement_um(p, i, i + 1))
-                             .assign(pair=i))
-            table = pd.concat(pairs, ignore_index=True)
-            prefix = "" if source == "recon" else "truth_"
-            values.update({prefix + k: v for k, v in feature_errors(table).items()})
-            tables.append(table.assign(source=source))
-        return values, pd.concat(tables, ignore_index=True)
+
+        def pair_table(stack: np.ndarray, i: int) -> pd.DataFrame:
+            at_i = truth.flow_map(features, 0, i) if i else features
+            return feature_displacements(stack[i], stack[i + 1], problem.eval_grid, at_i, truth.fwhm_um,
+                                         self.params, lambda p: truth.displacement_um(p, i, i + 1))
+
+        values, table = over_pairs_with_floor(volumes, scoring, pair_table, feature_errors)
+        return {**nan, **values}, table

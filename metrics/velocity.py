@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 
 from bench.columns import Column
+from bench.evaluation import over_pairs_with_floor
 from bench.plugins import Metric
 from bench.velocity import CorrelationSettings, beamlet_displacements, velocity_errors
 
@@ -44,17 +45,8 @@ class Velocity(Metric):
         problem, truth = scoring.problem, scoring.truth
         if problem.n_instants < 2 or not truth.beamlets or truth.flow_map is None:
             return {}, pd.DataFrame()
-        values: dict[str, float] = {}
-        tables = []
-        for source, stack in (("recon", volumes), ("truth", truth.volumes)):
-            if stack is None:
-                continue
-            pairs = [self._pair(stack, i, problem, truth).assign(pair=i) for i in range(problem.n_instants - 1)]
-            table = pd.concat(pairs, ignore_index=True)
-            prefix = "" if source == "recon" else "truth_"
-            values.update({prefix + k: v for k, v in velocity_errors(table).items()})
-            tables.append(table.assign(source=source))
-        return values, pd.concat(tables, ignore_index=True)
+        return over_pairs_with_floor(volumes, scoring, lambda stack, i: self._pair(stack, i, problem, truth),
+                                     velocity_errors)
 
     def _pair(self, stack: np.ndarray, i: int, problem, truth) -> pd.DataFrame:
         """Slice-wise displacements from instant i to i + 1, windows at the beamlets' t₀ positions."""
