@@ -14,13 +14,9 @@ from typing import Callable
 import torch
 
 from bench.neural.rays import sample_points, stratified_depths
+from bench.neural.sampling import DepthProposal
 
 Field = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-def line_integral(values: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
-    """Σ_k E_k·Δz of samples ``values`` (R, S) on strata of equal width ``dz`` (R,)."""
-    return values.sum(dim=-1) * dz
 
 
 def render(
@@ -34,15 +30,22 @@ def render(
     t: torch.Tensor,
     samples: int,
     generator: torch.Generator | None = None,
+    proposal: DepthProposal | None = None,
 ) -> torch.Tensor:
     """Rendered intensities (R,) of R rays x(z) = x0 − a_x·z, y(z) = y0 − a_y·z over [z_near, z_far].
 
     ``field(points_um (N, 3), t (N,))`` returns E (N,) per µm of depth; ``t``
     (R,) is each ray's normalised time. With a ``generator`` the depths are
-    jittered within their strata (training), else stratum midpoints.
+    jittered within their strata (training), else stratum midpoints. With a
+    ``proposal`` as well, the depths follow it and each sample is weighted by
+    its inverse density (:class:`bench.neural.sampling.DepthProposal`).
     """
-    z, dz = stratified_depths(z_near_um, z_far_um, samples, generator)
+    if proposal is not None and generator is not None:
+        z, weights = proposal.sample(x0_um, y0_um, a_x, a_y, z_near_um, z_far_um, samples, generator)
+    else:
+        z, dz = stratified_depths(z_near_um, z_far_um, samples, generator)
+        weights = dz[:, None]
     points = sample_points(x0_um, y0_um, a_x, a_y, z)
     times = t[:, None].expand_as(z)
     values = field(points.reshape(-1, 3), times.reshape(-1)).reshape(z.shape)
-    return line_integral(values, dz)
+    return (values * weights).sum(dim=-1)

@@ -54,6 +54,7 @@ from bench.errors import BenchError, DatasetError, ParameterError
 from bench.neural.field import NeuralField
 from bench.neural.rays import RayTable
 from bench.neural.render import render
+from bench.neural.sampling import DepthProposal, RaySampler, occupancy_from_images
 from bench.problem import EvalGrid, Problem, Reconstruction
 
 HOLDOUT_MAX_SIDE = 32  # held-out sub-image side per EI, px
@@ -96,6 +97,9 @@ class TrainingParams:
     seed: int = 0
     device: str = "cpu"  # "cpu" or "cuda"
     checkpoint_dir: str | None = None  # folder for resumable checkpoints (None: none written)
+    ray_sampling: str = "uniform"  # "uniform", or "intensity": rays drawn by pixel intensity (bench.neural.sampling)
+    uniform_fraction: float = 0.25  # share of the ray draws spread uniformly over the pixels (intensity sampling)
+    depth_sampling: str = "uniform"  # "uniform" strata, or "occupancy": depths where a back-projection sees light
 
     def __post_init__(self) -> None:
         positive = {"rays": self.rays, "samples": self.samples, "iterations": self.iterations,
@@ -109,6 +113,13 @@ class TrainingParams:
             raise ParameterError(f"lr_decay is the final/initial learning-rate ratio, in (0, 1]; not {self.lr_decay}")
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             raise ParameterError(f"time_budget_s must be > 0 s (or none), not {self.time_budget_s}")
+        if self.ray_sampling not in ("uniform", "intensity"):
+            raise ParameterError(f"ray_sampling must be 'uniform' or 'intensity', not {self.ray_sampling!r}")
+        if self.depth_sampling not in ("uniform", "occupancy"):
+            raise ParameterError(f"depth_sampling must be 'uniform' or 'occupancy', not {self.depth_sampling!r}")
+        if not 0 < self.uniform_fraction <= 1:
+            raise ParameterError(f"uniform_fraction must lie in (0, 1] (a floor keeps the loss unbiased), "
+                                 f"not {self.uniform_fraction}")
         check_device(self.device)
 
 
@@ -200,14 +211,14 @@ def _to_device(rays: RayTable, device: torch.device) -> RayTable:
 
 def render_pixels(
     field: nn.Module, data: TrainingData, pixels: torch.Tensor, instants: torch.Tensor, samples: int,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | None = None, proposal: DepthProposal | None = None,
 ) -> torch.Tensor:
     """Rendered normalised intensities of ``pixels`` at ``instants`` (both (R,) on the device)."""
     r = data.rays
     views = data.view_of(pixels)
     return render(
         field, r.x0_um[pixels], r.y0_um[pixels], r.a_x[views], r.a_y[views],
-        r.z_near_um[pixels], r.z_far_um[pixels], data.times[instants], samples, generator,
+        r.z_near_um[pixels], r.z_far_um[pixels], data.times[instants], samples, generator, proposal,
     )
 
 
@@ -268,20 +279,24 @@ def make_optimizer(field: nn.Module, learning_rate: float) -> torch.optim.Adam:
 
 def training_step(
     field: nn.Module, optimizer: torch.optim.Optimizer, data: TrainingData, rays: int, samples: int,
-    generator: torch.Generator,
+    generator: torch.Generator, sampler: RaySampler | None = None, proposal: DepthProposal | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Draw ``rays`` random (instant, pixel) pairs, render them and take one optimiser step.
+    """Draw ``rays`` (instant, pixel) pairs (uniformly, or from ``sampler``), render them and take one step.
 
-    Returns the loss (mean squared error, detached), the squared errors (R,)
-    and the instants (R,). The step is skipped when the loss is not finite.
+    Returns the loss (mean squared error, importance-weighted with a sampler;
+    detached), the squared errors (R,) and the instants (R,). The step is
+    skipped when the loss is not finite.
     """
     device = data.targets.device
-    instants = torch.randint(data.n_instants, (rays,), generator=generator).to(device)
-    pick = torch.randint(len(data.train_pixels), (rays,), generator=generator).to(device)
-    pixels = data.train_pixels[pick]
-    predicted = render_pixels(field, data, pixels, instants, samples, generator)
+    if sampler is None:
+        instants = torch.randint(data.n_instants, (rays,), generator=generator).to(device)
+        pick = torch.randint(len(data.train_pixels), (rays,), generator=generator).to(device)
+        pixels, weights = data.train_pixels[pick], None
+    else:
+        instants, pixels, weights = sampler.draw(data.train_pixels, rays, generator)
+    predicted = render_pixels(field, data, pixels, instants, samples, generator, proposal)
     squared = (predicted - data.targets[instants, pixels]) ** 2
-    loss = squared.mean()
+    loss = squared.mean() if weights is None else (weights * squared).mean()
     if bool(torch.isfinite(loss)):
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -344,6 +359,13 @@ def train_field(
     optimizer = make_optimizer(field, params.learning_rate)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=params.lr_decay ** (1.0 / params.iterations))
     generator = torch.Generator().manual_seed(params.seed + 1)
+    sampler = (RaySampler.by_intensity(data.targets, data.train_pixels, params.uniform_fraction)
+               if params.ray_sampling == "intensity" else None)
+    proposal = None
+    if params.depth_sampling == "occupancy":
+        occupancy = occupancy_from_images(problem.geometry, problem.images, problem.eval_grid.bounds_um)
+        proposal = DepthProposal(torch.from_numpy(occupancy.astype(np.float32)).to(device),
+                                 problem.eval_grid.bounds_um)
     rows: list[dict[str, float]] = []
     iteration, train_s = 0, 0.0
 
@@ -399,7 +421,8 @@ def train_field(
                 break
             start = time.perf_counter()
             lr = optimizer.param_groups[0]["lr"]
-            loss, squared, instants = training_step(field, optimizer, data, params.rays, params.samples, generator)
+            loss, squared, instants = training_step(field, optimizer, data, params.rays, params.samples, generator,
+                                                    sampler, proposal)
             if not bool(torch.isfinite(loss)):
                 reason = f"training loss became {loss.item()} at iteration {iteration + 1}"
                 raise _diverged(reason, problem, rows, iteration, params, checkpoint)
