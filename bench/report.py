@@ -7,7 +7,7 @@ parameter and error text escaped. The page opens with
 
 * the leaderboard (:mod:`bench.leaderboard`): method × dataset with the
   headline columns, the best real method per column highlighted, the trivial
-  baselines as the floor, a real method that does not beat the floor flagged;
+  baselines as the floor, a real method worse than the floor flagged;
 * beside it wall time against the velocity error and the beamlet-mask NRMSE;
 
 then per dataset the cost table, per instant the metric table, XY slices at
@@ -536,7 +536,7 @@ class Report:
         parts.append(
             "<p>Per dataset: the best real method per column in <strong>bold green</strong>; grey rows marked "
             "(baseline) are trivial reconstructions, the floor; a red cell with "
-            '<span class="flag">!</span> marks a real method that does not beat the best baseline of its '
+            '<span class="flag">!</span> marks a real method worse than the best baseline of its '
             "dataset on that column. Per-instant columns are taken at the job's worst instant; time and memory "
             "are per job.</p>")
         if omitted:

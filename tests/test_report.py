@@ -279,7 +279,7 @@ def test_the_leaderboard_has_the_headline_columns_best_and_floor(report_page, de
     for heading in (mask_ssim, mask_nrmse):
         assert "floor" in blur[heading] and 'class="flag"' in blur[heading], heading
         assert "floor" not in exact[heading], heading
-    assert "does not beat the best baseline" in board  # the legend sentence
+    assert "worse than the best baseline" in board  # the legend sentence
 
 
 def test_the_time_quality_figure_stands_beside_the_leaderboard(report_page, declared):
