@@ -1,6 +1,6 @@
-"""Command line: ``python -m bench {geometry,datasets,list,run}``.
+"""Command line: ``python -m bench {geometry,datasets,list,run,sweep,report}``.
 
-Usage errors (:class:`bench.errors.BenchError`) print one line and exit 2.
+Usage errors (:class:`bench.errors.BenchError`), unwritable outputs included, print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -14,11 +14,16 @@ from bench.errors import BenchError
 
 DATA_ROOT = Path(os.environ.get("FIMIC_BENCH_DATA", "data"))
 RESULTS_ROOT = Path(os.environ.get("FIMIC_BENCH_RESULTS", "results"))
+CALIBRATION_HELP = ("calibration CSV (python -m bench geometry --write FILE makes one) that renders the datasets "
+                    "and is handed to the methods (default: thesis Table 2.1)")
 
 
 def _geometry(args: argparse.Namespace) -> int:
+    from bench.files import writable_file
     from bench.geometry import FIMicGeometry
 
+    if args.write:
+        writable_file(args.write, "calibration file", "choose another path with --write FILE")
     geometry = FIMicGeometry.from_csv(args.calibration) if args.calibration else FIMicGeometry.default()
     geometry = geometry.binned(args.binning)
     table = geometry.table()
@@ -37,7 +42,10 @@ def _datasets(args: argparse.Namespace) -> int:
 
     if args.datasets_command == "list":
         return dataset_store.cli_list(root=args.root)
-    return dataset_store.cli_build(args.name, root=args.out, assignments=args.set or [], progress=not args.quiet)
+    if args.datasets_command == "verify":
+        return dataset_store.cli_verify(args.name, root=args.root)
+    return dataset_store.cli_build(args.name, root=args.out, assignments=args.set or [], profile=args.profile,
+                                   calibration=args.calibration, progress=not args.quiet)
 
 
 def _list(args: argparse.Namespace) -> int:
@@ -50,8 +58,15 @@ def _then_report(code: int, run_dir: Path, args: argparse.Namespace) -> int:
     if args.report:
         from bench import report
 
+        _writable_report(report.default_report_path(run_dir))
         report.cli_report(str(run_dir), results_root=Path(args.out), out=None, progress=not args.quiet)
     return code
+
+
+def _writable_report(path: Path) -> None:
+    from bench.files import writable_file
+
+    writable_file(path, "report file", "choose another with 'report --out FILE' (or set $FIMIC_BENCH_REPORTS)")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -69,6 +84,8 @@ def _sweep(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from bench import report
 
+    _writable_report(args.out if args.out is not None else report.default_report_path(
+        report.find_run(args.run, args.results)))
     return report.cli_report(args.run, results_root=args.results, out=args.out)
 
 
@@ -87,13 +104,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("datasets", help="build or list synthetic datasets")
     dsub = p.add_subparsers(dest="datasets_command", required=True)
-    b = dsub.add_parser("build", help="build (or reuse) a dataset")
+    b = dsub.add_parser("build", help="build (or reuse, after verifying it) a dataset")
     b.add_argument("name", help="dataset plug-in name, e.g. poiseuille or turbulent")
+    b.add_argument("--profile", choices=("quick", "paper"), default="quick",
+                   help="quick: the 64³ grid 'run --profile quick' uses (default); paper: the thesis' 256³")
     b.add_argument("--out", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
-    b.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dataset parameter")
+    b.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a dataset parameter, e.g. seed=3 (or turbulent.seed=3)")
+    b.add_argument("--calibration", type=Path, help=CALIBRATION_HELP)
     b.add_argument("--quiet", action="store_true", help="no progress display")
     ls = dsub.add_parser("list", help="list available dataset plug-ins and built entries")
     ls.add_argument("--root", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    v = dsub.add_parser("verify", help="check every file of built entries against its recorded content hash")
+    v.add_argument("name", nargs="?", help="an entry (folder name or path) or a dataset plug-in (default: all)")
+    v.add_argument("--root", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
     p.set_defaults(func=_datasets)
 
     p = sub.add_parser("list", help="list every method, dataset and metric plug-in with its parameters")
@@ -111,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
     p.add_argument("--views", default=None, help="view subset, e.g. '9,10,11' or '1-6,9' (default: all 19)")
     p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
+    p.add_argument("--calibration", type=Path, help=CALIBRATION_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--workers", type=int, default=1, help="parallel jobs in a local process pool (default 1)")
     p.add_argument("--report", action="store_true", help="write the HTML report of the run at the end")
@@ -124,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", default=None, help="Ray cluster address host:port (default: start a local one)")
     p.add_argument("--cpus-per-job", type=float, default=1.0, help="CPUs each Ray task declares")
     p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
+    p.add_argument("--calibration", type=Path, help=CALIBRATION_HELP)
     p.add_argument("--out", type=Path, default=RESULTS_ROOT, help=f"results folder (default {RESULTS_ROOT})")
     p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
     p.add_argument("--quiet", action="store_true", help="no progress display")

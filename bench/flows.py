@@ -1,11 +1,13 @@
 """Velocity fields that displace the tagged beamlets, and their RK4 advection.
 
 World coordinates are the measurement box's (x, y, z) in µm, velocities in
-µm/s, time in s. Three flows (DESIGN.md §3):
+µm/s, time in s. Four flows (DESIGN.md §3, issue 11):
 
 * :class:`PoiseuilleFlow`: u(z) = u_max[1 − (2z/H)²] along x (thesis Eq. 3.4).
 * :class:`SyntheticChannelFlow`: a synthetic near-wall turbulent channel flow
   at Re_τ = 5200 standing in for JHTDB channel5200 (thesis §3.2.2).
+* :class:`StagnationFlow`: Homann's axisymmetric stagnation-point flow
+  against a wall (the thesis chapter 5 jet).
 * :class:`GriddedFlow`: a user-supplied gridded velocity cutout (e.g. JHTDB).
 
 The channel flow's wall-normal axis is the optical axis z (wall distance
@@ -14,13 +16,18 @@ y_w = z − z_wall), its streamwise axis x and its spanwise axis y.
 
 from __future__ import annotations
 
+import functools
 import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from numba import njit
 from numpy.polynomial import chebyshev
-from scipy.interpolate import RegularGridInterpolator
+from scipy.integrate import solve_bvp
+from scipy.interpolate import CubicSpline, RegularGridInterpolator
 
 from bench.errors import DatasetError, ParameterError
 
@@ -40,13 +47,24 @@ def rk4_steps(duration_s: float, max_step_s: float) -> int:
     return max(1, math.ceil(abs(duration_s) / max_step_s - 1e-9))
 
 
-def advect(flow: Flow, points_um: np.ndarray, t0_s: float, t1_s: float, *, max_step_s: float) -> np.ndarray:
+_PARALLEL_MIN_POINTS = 16_384  # per thread: below this a thread costs more than it saves
+
+
+def advect(flow: Flow, points_um: np.ndarray, t0_s: float, t1_s: float, *, max_step_s: float,
+           threads: int = 1) -> np.ndarray:
     """Positions at ``t1_s`` of the particles at ``points_um`` (N, 3) at ``t0_s``.
 
     Classical fixed-step RK4 with ``rk4_steps(t1 − t0, max_step_s)`` equal
     steps. ``t1_s < t0_s`` integrates backwards: the inverse flow map Φ⁻¹.
+    ``threads`` > 1 advects equal parts of the points concurrently (numpy
+    releases the GIL); the result does not depend on it.
     """
     p = np.array(points_um, dtype=np.float64, copy=True)
+    parts = min(threads, len(p) // _PARALLEL_MIN_POINTS)
+    if parts > 1:
+        with ThreadPoolExecutor(parts) as pool:
+            return np.concatenate(list(pool.map(
+                lambda part: advect(flow, part, t0_s, t1_s, max_step_s=max_step_s), np.array_split(p, parts))))
     n = rk4_steps(t1_s - t0_s, max_step_s)
     h = (t1_s - t0_s) / n
     for i in range(n):
@@ -57,6 +75,51 @@ def advect(flow: Flow, points_um: np.ndarray, t0_s: float, t1_s: float, *, max_s
         k4 = flow.velocity_um_s(p + h * k3, t + h)
         p += (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return p
+
+
+@njit(cache=True, nogil=True)
+def _cubic_at(coefficients: np.ndarray, step: float, t: float, col: int) -> tuple[float, float]:
+    """Value and derivative at t ≥ 0 of column ``col`` of a :class:`CubicTable` (its coefficients)."""
+    n = coefficients.shape[1]
+    last = n * step
+    i = min(int(t / step), n - 1)
+    s = min(t, last) - i * step
+    c0, c1, c2, c3 = (coefficients[0, i, col], coefficients[1, i, col], coefficients[2, i, col],
+                      coefficients[3, i, col])
+    value = ((c0 * s + c1) * s + c2) * s + c3
+    derivative = (3.0 * c0 * s + 2.0 * c1) * s + c2
+    return value + max(t - last, 0.0) * derivative, derivative
+
+
+@njit(cache=True, nogil=True)
+def _cubic_columns(coefficients: np.ndarray, step: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    columns = coefficients.shape[2]
+    value, derivative = np.empty((t.size, columns)), np.empty((t.size, columns))
+    for p in range(t.size):
+        for col in range(columns):
+            value[p, col], derivative[p, col] = _cubic_at(coefficients, step, t[p], col)
+    return value, derivative
+
+
+@dataclass(frozen=True)
+class CubicTable:
+    """Functions tabulated on the uniform nodes 0, step, 2·step, …: a not-a-knot cubic spline (C², so a
+    velocity built from its derivative is C¹ and RK4 keeps its order), continued linearly beyond the
+    last node. ``coefficients`` (4, nodes − 1, columns) are scipy's, highest power first."""
+
+    step: float
+    coefficients: np.ndarray
+
+    @classmethod
+    def fit(cls, step: float, values: np.ndarray) -> "CubicTable":
+        """The spline through ``values`` (nodes, columns) or (nodes,)."""
+        values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+        spline = CubicSpline(step * np.arange(len(values)), values, axis=0)
+        return cls(float(step), np.ascontiguousarray(spline.c))
+
+    def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Values and derivatives (N, columns) at t ≥ 0 (N,)."""
+        return _cubic_columns(self.coefficients, self.step, np.ascontiguousarray(t, dtype=np.float64))
 
 
 class PoiseuilleFlow:
@@ -82,6 +145,82 @@ class PoiseuilleFlow:
         p = np.asarray(points_um, dtype=np.float64)
         out = np.zeros_like(p)
         out[:, 0] = self.streamwise_um_s(p[:, 2])
+        return out
+
+
+# --------------------------------------------------------------------------- stagnation-point flow
+@dataclass(frozen=True)
+class HomannProfile:
+    """Homann's similarity solution: f(η) as a :class:`CubicTable` in η, and the wall shear f''(0)."""
+
+    f: CubicTable
+    eta_max: float
+    wall_shear: float
+
+    @property
+    def displacement_thickness(self) -> float:
+        """lim (η − f(η)) for η → ∞: the displacement thickness in units of √(ν/a)."""
+        return float(self.eta_max - self.f(np.array([self.eta_max]))[0][0, 0])
+
+
+@functools.lru_cache(maxsize=1)
+def homann_profile(eta_max: float = 10.0, nodes: int = 4001) -> HomannProfile:
+    """Solve f‴ + 2ff″ − f′² + 1 = 0, f(0) = f′(0) = 0, f′(∞) = 1 (Homann 1936) once, to 10⁻¹⁰.
+
+    f′(η_max = 10) differs from 1 by less than 10⁻¹⁰, so beyond η_max the
+    flow is the inviscid stagnation flow f = η − δ* (the table's linear
+    continuation).
+    """
+    eta = np.linspace(0.0, eta_max, 201)
+    decay = np.exp(-eta)
+    solution = solve_bvp(lambda _, y: np.vstack([y[1], y[2], y[1] ** 2 - 2.0 * y[0] * y[2] - 1.0]),
+                         lambda a, b: np.array([a[0], a[1], b[1] - 1.0]), eta,
+                         np.vstack([eta - 1.0 + decay, 1.0 - decay, decay]), tol=1e-10, max_nodes=100_000)
+    if not solution.success:
+        raise RuntimeError(f"Homann's equation did not converge: {solution.message}")
+    grid = np.linspace(0.0, eta_max, nodes)
+    return HomannProfile(CubicTable.fit(float(grid[1]), solution.sol(grid)[0]), eta_max,
+                         float(solution.y[2, 0]))
+
+
+class StagnationFlow:
+    """Axisymmetric stagnation-point flow against a wall (Homann 1936): an exact Navier–Stokes solution.
+
+    u_r = a·r·f′(η), u_z = −2√(aν)·f(η), η = z_w·√(a/ν) with z_w = z −
+    ``wall_z_um`` the distance from the wall (the fluid lies at z > wall) and
+    r the distance from the jet axis through (``axis_x_um``, ``axis_y_um``).
+    f is the cubic spline of :func:`homann_profile` and f′ its exact
+    derivative, so ∇·u = 2a·f′ − 2√(aν)·f′·√(a/ν) = 0 to rounding; u = 0 on
+    and below the wall. The boundary layer is √(ν/a) thick (η = 1).
+    """
+
+    def __init__(self, *, strain_rate_s: float, nu_m2_s: float = 1.0e-6, wall_z_um: float = -900.0,
+                 axis_x_um: float = 0.0, axis_y_um: float = 0.0) -> None:
+        if not strain_rate_s > 0:
+            raise ParameterError(f"strain rate a = {strain_rate_s} 1/s: the jet must flow towards the wall; "
+                                 f"give strain_rate_s > 0")
+        if not nu_m2_s > 0:
+            raise ParameterError(f"kinematic viscosity {nu_m2_s} m²/s must be > 0 (water at 20 °C: 1e-6)")
+        self.strain_rate_s = float(strain_rate_s)
+        self.nu_um2_s = float(nu_m2_s) * 1e12
+        self.wall_z_um = float(wall_z_um)
+        self.axis_um = (float(axis_x_um), float(axis_y_um))
+        self.profile = homann_profile()
+
+    @property
+    def boundary_layer_um(self) -> float:
+        """√(ν/a), µm."""
+        return math.sqrt(self.nu_um2_s / self.strain_rate_s)
+
+    def velocity_um_s(self, points_um: np.ndarray, t_s: float) -> np.ndarray:
+        p = np.asarray(points_um, dtype=np.float64)
+        eta = (p[:, 2] - self.wall_z_um) / self.boundary_layer_um
+        f, df = (a[:, 0] for a in self.profile.f(np.maximum(eta, 0.0)))
+        radial = np.where(eta > 0, self.strain_rate_s * df, 0.0)
+        out = np.empty_like(p)
+        out[:, 0] = radial * (p[:, 0] - self.axis_um[0])
+        out[:, 1] = radial * (p[:, 1] - self.axis_um[1])
+        out[:, 2] = np.where(eta > 0, -2.0 * math.sqrt(self.strain_rate_s * self.nu_um2_s) * f, 0.0)
         return out
 
 
@@ -129,6 +268,21 @@ def rms_plus(y_plus: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     d_series = chebyshev.chebval(t, chebyshev.chebder(_RMS_CHEBYSHEV[:, 1])) * scale
     slope = (2.0 * xi * series[1] + xi**2 * d_series) / (1.0 + y)
     return u, v, w, np.where((raw >= 0.0) & (raw <= RMS_FIT_Y_PLUS_MAX), slope, 0.0)
+
+
+# Correlation coefficient of the shear stress ρ = −u'v'⁺/(u'⁺v'⁺) = Σ c_i T_i(2ξ/ξ_max − 1), ξ = ln(1 + y⁺):
+# a Chebyshev fit to Lee & Moser (2015), Re_τ = 5200, y⁺ ≤ 2000. With the rms fits, −u'v'⁺ = ρ·u'⁺·v'⁺ is within
+# 1.5 % of the DNS for y⁺ ≥ 0.05 (0.6 % for 30 ≤ y⁺ ≤ 1000); its peak is 0.957 at y⁺ ≈ 100 (DNS: 0.956).
+_RHO_CHEBYSHEV = np.array([0.326491, 0.0827242, -0.0485464, 0.0364017, -0.00633779, -0.0129677, 0.0114937,
+                           -0.00148758, -0.00714127, 0.00535255, -0.000199108, -0.00180968])
+
+
+def shear_stress_plus(y_plus: np.ndarray) -> np.ndarray:
+    """Lee & Moser Reynolds shear stress u'v'⁺ (negative) at y⁺, clamped to the fit range like :func:`rms_plus`."""
+    u, v, _, _ = rms_plus(y_plus)
+    y = np.clip(np.asarray(y_plus, dtype=np.float64), 0.0, RMS_FIT_Y_PLUS_MAX)
+    rho = chebyshev.chebval(2.0 * np.log1p(y) / math.log1p(RMS_FIT_Y_PLUS_MAX) - 1.0, _RHO_CHEBYSHEV)
+    return -rho * u * v
 
 
 # --------------------------------------------------------------------------- Fourier tensor fields
@@ -186,86 +340,247 @@ class _ModeFamily:
         return _d_x(t, self.kappa) + _d_z(t, self.sigma)
 
 
-class _FourierFields:
-    """Tensor fields of several mode families, evaluated together.
+@njit(fastmath=True, cache=True, nogil=True)
+def _angles(phases: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+    """out[a, p] = phases[a] · (x[p], y[p], z[p])."""
+    for a in range(phases.shape[0]):
+        kx, ky, kz = phases[a, 0], phases[a, 1], phases[a, 2]
+        for p in range(x.size):
+            out[a, p] = kx * x[p] + ky * y[p] + kz * z[p]
 
-    All phases come from one product (N, 3) @ (3, Σ 2K) of the points
-    (x − U_c t, y, z) with the families' wavenumbers; cosines, sines and the
-    contractions (one GEMM per family and x factor) run in ``dtype``:
-    float32 uses SIMD trigonometry (about 10⁻⁶ relative error), float64 is
-    exact to rounding.
+
+@njit(fastmath=True, cache=True, nogil=True)
+def _contract(cos: np.ndarray, sin: np.ndarray, tensors: np.ndarray, blocks: np.ndarray, out: np.ndarray) -> None:
+    """out[f, p] = Σ_ij tensors[f, i, j]·X_i[p]·Z_j[p] with the factors of the potential ``blocks[f]``.
+
+    Rows 2K·b … 2K·b + K − 1 of ``cos``, ``sin`` (angles × points) are the x
+    angles of potential b, the next K rows its z angles; X = (cos, sin) of
+    the x angles, Z of the z angles. Points run innermost (SIMD).
+    """
+    n_fields, two_k = tensors.shape[0], tensors.shape[1]
+    k = two_k // 2
+    for f in range(n_fields):
+        base = two_k * blocks[f]
+        row = out[f]
+        row[:] = 0.0
+        for i in range(two_k):
+            x = cos[base + i] if i < k else sin[base + i - k]
+            for j in range(two_k):
+                z = cos[base + k + j] if j < k else sin[base + j]
+                w = tensors[f, i, j]
+                for p in range(row.size):
+                    row[p] += w * x[p] * z[p]
+
+
+class _FourierFields:
+    """Tensor fields of several potentials, evaluated together.
+
+    All angles come from the points (x − U_c t, y, z) and the potentials'
+    wavenumbers; cosines and sines (numpy, SIMD) and the contraction
+    (:func:`_contract`) run in ``dtype``: float32 has about 10⁻⁶ relative
+    error, float64 is exact to rounding.
     """
 
     def __init__(self, families: list[_ModeFamily], fields: list[list[np.ndarray]], dtype: type) -> None:
         self.dtype = dtype
-        columns, self.blocks = [], []
-        offset = 0
-        for family, family_fields in zip(families, fields):
+        rows, tensors, blocks = [], [], []
+        for b, (family, family_fields) in enumerate(zip(families, fields)):
             n = family.k.size
-            w = np.zeros((3, 2 * n))
-            w[0, :n], w[1, :n] = family.k, family.kappa
-            w[1, n:], w[2, n:] = family.sigma, family.q
-            columns.append(w)
-            stack = np.stack(family_fields)  # [field, a, b, m, n]
-            # Rows m, columns (field, b, n), one matrix per x factor a (cos, sin).
-            matrices = [np.ascontiguousarray(stack[:, a].transpose(2, 0, 1, 3).reshape(n, -1), dtype=dtype)
-                        for a in (0, 1)]
-            self.blocks.append((offset, n, len(family_fields), matrices))
-            offset += 2 * n
-        self.phases = np.concatenate(columns, axis=1).astype(dtype)
+            x_angles = np.column_stack([family.k, family.kappa, np.zeros(n)])
+            z_angles = np.column_stack([np.zeros(n), family.sigma, family.q])
+            rows += [x_angles, z_angles]
+            tensors += [t.transpose(0, 2, 1, 3).reshape(2 * n, 2 * n) for t in family_fields]  # [(a, m), (b, n)]
+            blocks += [b] * len(family_fields)
+        self.phases = np.concatenate(rows).astype(dtype)
+        self.tensors = np.ascontiguousarray(tensors, dtype=dtype)
+        self.blocks = np.array(blocks, dtype=np.int64)
 
-    def evaluate(self, points: np.ndarray) -> list[np.ndarray]:
-        """Per family, the values (N, fields) at wall-unit points (x − U_c t, y, z) (N, 3)."""
-        angles = points.astype(self.dtype) @ self.phases
-        cos, sin = np.cos(angles), np.sin(angles)
-        out = []
-        for offset, n, n_fields, (from_cos, from_sin) in self.blocks:
-            xs, zs = slice(offset, offset + n), slice(offset + n, offset + 2 * n)
-            partial = (cos[:, xs] @ from_cos + sin[:, xs] @ from_sin).reshape(len(points), n_fields, 2, n)
-            values = (np.einsum("pfn,pn->pf", partial[:, :, 0], cos[:, zs])
-                      + np.einsum("pfn,pn->pf", partial[:, :, 1], sin[:, zs]))
-            out.append(values.astype(np.float64))
+    def evaluate(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The fields (fields, N), in the given order, at the wall-unit points x − U_c t, y, z (N,)."""
+        x, y, z = (np.ascontiguousarray(a, dtype=self.dtype) for a in (x, y, z))
+        angles = np.empty((len(self.phases), x.size), dtype=self.dtype)
+        _angles(self.phases, x, y, z, angles)
+        out = np.empty((len(self.tensors), x.size), dtype=self.dtype)
+        _contract(np.cos(angles), np.sin(angles), self.tensors, self.blocks, out)
         return out
 
 
-# Wavelength bands (λx⁺, λz⁺) of the mode families, disjoint in x so every mode is distinct.
-# Vortices carry v'; near the wall v' ∝ y² is fixed by the DNS and continuity makes their
-# u' and w' ∝ y, so they must be small (≲ 180 wall units) to stay within the u', w' budgets
-# (no envelope is clipped for y⁺ ≥ 0.05 over 40 tested seeds). Streaks: long in x, spaced
-# ≥ 100 in z. Spanwise motions: wide in z. The smallest wavelength, 90 δ_ν = 156 µm, keeps
-# the inverse flow map smooth on a 24 µm lattice (ground truth map_stride 4).
+# Attached eddies: scale families centred at the heights y⁺ (equally spaced in ξ = ln(1 + y⁺), by ln 8), each
+# with every wavelength of FAMILY_BANDS times its scale, so structures grow with the wall distance; the
+# near-wall family keeps the viscous scales. Between two centres the families hand over within the middle
+# RAMP fraction of the gap (1: all of it, the gentlest hand-over; a point sees at most two families).
+SCALE_FAMILIES = ((15.0, 1.0), (127.0, 1.7), (1023.0, 3.0))  # (centre y⁺, scale)
+RAMP = 1.0
+# Wavelength bands (λx⁺, λz⁺) of the potentials of a family at scale 1: vortices (poloidal: v', shear stress),
+# streaks (toroidal: u'), spanwise motions (toroidal: w'). Near the wall v' ∝ y² is fixed by the DNS and
+# continuity ties horizontal motion ∝ y to it, ∝ 1/|k_h| per mode, so the vortices must be small (λz⁺ ≤ 120)
+# to stay within the u', w' budgets, and long in x (λx⁺ ≥ λz⁺) so that the shear-stress part −cF adds little
+# w'; streaks are long in x and spaced ≥ 100 in z. λx⁺ is capped at LAMBDA_X_MAX_PLUS (14 mm), so that the
+# 1.5 mm window holds a useful part of the longest mode.
 FAMILY_BANDS = {
-    "vortices": ((90.0, 160.0), (110.0, 200.0)),
+    "vortices": ((120.0, 240.0), (70.0, 120.0)),
     "streaks": ((400.0, 4000.0), (100.0, 400.0)),
     "spanwise": ((250.0, 400.0), (150.0, 1000.0)),
 }
+LAMBDA_X_MAX_PLUS = 8000.0
 TILT_DEG = (5.0, 15.0)  # inclination of the streamwise factor to the wall
+SMOOTHING = 0.02  # of a family's share of u'², w'²: where a toroidal envelope would turn negative
+MIN_CONVECTION_PLUS = 10.0  # each family convects at U⁺ of its centre height, near-wall ones at 10 u_τ
+_ENVELOPE_NODES = 2049  # envelopes tabulated uniformly in ξ from the wall to RMS_FIT_Y_PLUS_MAX
 _CHUNK_POINTS = 4096
+
+
+def _x_antiderivative(t: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """∂_x⁻¹ of a tensor field: cos θ → sin θ/k, sin θ → −cos θ/k (so that ∂_x of it is the field again)."""
+    return np.stack([-t[1] / k[:, None], t[0] / k[:, None]])
+
+
+def _z_antiderivative(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """∂_z⁻¹ of a tensor field, like :func:`_x_antiderivative` for the z factor."""
+    return np.stack([-t[:, 1] / q, t[:, 0] / q], axis=1)
+
+
+def _smooth_positive(x: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """max(x, 0) rounded over ±SMOOTHING·scale, so that √ of it stays smooth where x changes sign."""
+    a2 = (SMOOTHING * scale) ** 2
+    root = np.sqrt(x**2 + a2)
+    below = 0.5 * np.divide(a2, root - x, out=np.zeros_like(x), where=root - x > 0)  # no cancellation
+    return np.where(x > 0, 0.5 * (x + root), below)
+
+
+def _windows(xi: np.ndarray) -> np.ndarray:
+    """√w_j(ξ) (families, len(ξ)): a smooth partition Σ w_j = 1 of the wall distance among SCALE_FAMILIES.
+
+    w_j ∝ φ_j²: φ_j = 1 within (1 − RAMP)/2 gaps Δ of the centre ξ_j (and below the first, above the
+    last), falling to 0 at (1 + RAMP)/2 gaps as 1 − S, S the quintic smoothstep; so √w_j is C² and
+    the velocity, which holds its derivative, C¹.
+    """
+    centres = np.log1p([y for y, _ in SCALE_FAMILIES])
+    spacing = float(np.diff(centres).mean()) if len(centres) > 1 else 1.0
+    offset = np.abs(xi[None, :] - centres[:, None]) / spacing
+    offset[0, xi < centres[0]] = 0.0
+    offset[-1, xi > centres[-1]] = 0.0
+    ramp = np.clip((offset - 0.5 * (1.0 - RAMP)) / RAMP, 0.0, 1.0)
+    bumps = 1.0 - ramp**3 * (10.0 - 15.0 * ramp + 6.0 * ramp**2)
+    return bumps / np.sqrt(np.sum(bumps**2, axis=0))
+
+
+class _ScaleFamily:
+    """Three potentials at one scale whose envelopes live in one window of the wall distance.
+
+    In wall units, with F the vortex potential and H_s, H_t the streak and
+    spanwise ones (random Fourier series, :class:`_ModeFamily`), the family's
+    velocity is ∇×∇×(gF e_y) + ∇×(c ∂_z⁻¹F e_y) + ∇×(d ∂_x⁻¹∂_zF e_y)
+    + ∇×(h_s H_s e_y) + ∇×(h_t H_t e_y):
+
+        u' = g′F_x + g F_xy − c F − d ∂_x⁻¹∂_z²F − h_s ∂_zH_s − h_t ∂_zH_t,   v' = −g ∇_h²F,
+        w' = (g′ + d) F_z + g F_zy + c ∂_x∂_z⁻¹F + h_s ∂_xH_s + h_t ∂_xH_t,
+
+    each term solenoidal for any envelopes g, c, d, h_s, h_t of y. The
+    second term's u' = −cF is correlated with v' = g(k² + q²)F mode by mode
+    and carries the Reynolds shear stress; the third cancels the F_z part of
+    w' (near the wall g′F_z alone would exceed w'², as v' ∝ y² and w' ∝ y).
+    The plane averages of u'², v'², w'² and u'v' are exact quadratic forms in
+    the envelopes, so at every height g gives v'² exactly, c then u'v', d
+    the projection, and (h_s², h_t²) the rest of u'² and w'², each times the
+    family's share w_j(y) of the wall distance.
+    """
+
+    def __init__(self, rng: np.random.Generator, n: int, scale: float, convection_plus: float, window: np.ndarray,
+                 xi: np.ndarray, dtype: type) -> None:
+        def bands(name: str) -> tuple[tuple[float, float], tuple[float, float]]:
+            (x0, x1), (z0, z1) = FAMILY_BANDS[name]
+            lambda_x = (min(scale * x0, LAMBDA_X_MAX_PLUS / 2), min(scale * x1, LAMBDA_X_MAX_PLUS))
+            return lambda_x, (scale * z0, scale * z1)
+
+        self.convection_plus = convection_plus
+        v, s, p = (_ModeFamily(rng, n, *bands(name), weight, TILT_DEG)
+                   for name, weight in (("vortices", lambda k, q: 1.0 / (k**2 + q**2)),
+                                        ("streaks", lambda k, q: 1.0 / q), ("spanwise", lambda k, q: 1.0 / k)))
+        f = v.potential
+        f_x, f_z = v.dx(f), v.dz(f)
+        u_basis = [f_x, v.dy(f_x), -f, -_x_antiderivative(v.dz(f_z), v.k)]
+        w_basis = [f_z, v.dy(f_z), v.dx(_z_antiderivative(f, v.q))]
+        v1 = -(v.dx(f_x) + v.dz(f_z))
+        g_s, g_t = s.potential, p.potential
+        toroidal = [[-s.dz(g_s), s.dx(g_s)], [-p.dz(g_t), p.dx(g_t)]]
+        # Field order, as _add_family combines them: F_x, F_xy, −F, −∂_x⁻¹∂_z²F, v₁ = −∇_h²F, F_z, F_zy,
+        # ∂_x∂_z⁻¹F, −∂_zH_s, ∂_xH_s, −∂_zH_t, ∂_xH_t.
+        self.fields = _FourierFields([v, s, p], [u_basis + [v1] + w_basis, *toroidal], dtype)
+
+        m = _mean_product
+        gram_u = np.array([[m(a, b) for b in u_basis] for a in u_basis])
+        gram_w = np.array([[m(a, b) for b in w_basis] for a in w_basis])
+        uv = np.array([m(a, v1) for a in u_basis])
+        (su, sw), (tu, tw) = ([m(c, c) for c in pair] for pair in toroidal)
+
+        y = np.expm1(xi)
+        u_rms, v_rms, w_rms, _ = rms_plus(y)
+        norm = math.sqrt(m(v1, v1))
+        step = float(xi[1] - xi[0])
+        g = window * v_rms / norm
+        dg = CubicTable.fit(step, g)(xi)[1][:, 0] / (1.0 + y)  # as the velocity will see it
+        ratio = np.divide(shear_stress_plus(y), v_rms, out=np.zeros_like(y), where=v_rms > 0)
+        c = (window * ratio * norm - dg * uv[0] - g * uv[1]) / uv[2]  # ⟨∂_x⁻¹∂_z²F v₁⟩ = 0
+        # d shares the horizontal motion that continuity ties to ∂v'/∂y between u' and w': it minimises
+        # u'²/U + w'²/V of the parts above, U and V the family's shares of u'² and w'².
+        share_u, share_w = window**2 * u_rms**2, window**2 * w_rms**2
+        b_u = (dg * gram_u[0, 3] + g * gram_u[1, 3] + c * gram_u[2, 3]) / np.maximum(share_u, 1e-300)
+        b_w = (dg * gram_w[0, 0] + g * gram_w[1, 0] + c * gram_w[2, 0]) / np.maximum(share_w, 1e-300)
+        d = -(b_u + b_w) / (gram_u[3, 3] / np.maximum(share_u, 1e-300) + gram_w[0, 0] / np.maximum(share_w, 1e-300))
+        a_u, a_w = np.stack([dg, g, c, d]), np.stack([dg + d, g, c])
+        rest_u = share_u - np.einsum("in,ij,jn->n", a_u, gram_u, a_u)
+        rest_w = share_w - np.einsum("in,ij,jn->n", a_w, gram_w, a_w)
+        det = su * tw - tu * sw
+        h_s2, h_t2 = (rest_u * tw - tu * rest_w) / det, (su * rest_w - sw * rest_u) / det
+        h_s2, h_t2 = _smooth_positive(h_s2, share_u / su), _smooth_positive(h_t2, share_w / tw)
+        self.envelopes = CubicTable.fit(step, np.column_stack([g, c, d, np.sqrt(h_s2), np.sqrt(h_t2)]))
+
+    def add_velocity_plus(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, index: np.ndarray,
+                          out: np.ndarray) -> None:
+        """Add this family's (u', v', w')⁺ at the points ``index`` of wall-unit x (convected frame), y > 0,
+        z (N,) to ``out`` (M, 3)."""
+        fields = self.fields.evaluate(x, y, z)
+        _add_family(fields, np.log1p(y), y, self.envelopes.step, self.envelopes.coefficients, index, out)
+
+
+@njit(cache=True, nogil=True)
+def _add_family(fields: np.ndarray, xi: np.ndarray, y: np.ndarray, step: float, envelopes: np.ndarray,
+                index: np.ndarray, out: np.ndarray) -> None:
+    """out[index[p]] += (u', v', w') of a :class:`_ScaleFamily` from its fields (in its order) and the
+    coefficients of its envelopes (g, c, d, h_s, h_t) over ξ = ln(1 + y)."""
+    for p in range(index.size):
+        g, g_xi = _cubic_at(envelopes, step, xi[p], 0)
+        c, _ = _cubic_at(envelopes, step, xi[p], 1)
+        d, _ = _cubic_at(envelopes, step, xi[p], 2)
+        h_s, _ = _cubic_at(envelopes, step, xi[p], 3)
+        h_t, _ = _cubic_at(envelopes, step, xi[p], 4)
+        dg = g_xi / (1.0 + y[p])
+        f = fields[:, p]
+        q = index[p]
+        out[q, 0] += dg * f[0] + g * f[1] + c * f[2] + d * f[3] + h_s * f[8] + h_t * f[10]
+        out[q, 1] += g * f[4]
+        out[q, 2] += (dg + d) * f[5] + g * f[6] + c * f[7] + h_s * f[9] + h_t * f[11]
 
 
 class SyntheticChannelFlow:
     """Synthetic near-wall turbulent channel flow with Lee & Moser (Re_τ = 5200) statistics.
 
-    Mean: U⁺(y⁺) by Reichardt's law. Fluctuations: solenoidal by construction,
-    u' = ∇×∇×(g(y)F e_y) + ∇×(h_s(y)G e_y) + ∇×(h_t(y)H e_y), a poloidal
-    potential (quasi-streamwise vortices: carries v', plus u', w') and two
-    toroidal ones (streaks: u'; spanwise motions: w'), each a random Fourier
-    series (bands in ``FAMILY_BANDS``) with modes inclined in y, frozen and
-    convected at U_c⁺ = ``convection_plus`` (Taylor). The envelopes are applied
-    to the *potentials*, not to the velocity: g enters through g and its exact
-    derivative g', so ∇·u' = 0 holds identically (rescaling velocity
-    components by y-dependent rms profiles would break it).
-
-    With the modes of the three families distinct, the x-z plane averages of
-    u'², v'², w'² at height y are exact quadratic forms in (g, g', h_s, h_t);
-    g = v'_LM/√⟨v₁²⟩ matches v' exactly and (h_s², h_t²) solve the 2 × 2
-    linear system for u' and w'. The compromise: the rms profiles hold as
-    averages over x-z planes many wavelengths wide (not in a single 1.5 mm
-    window), the spectra do not grow with y (no attached-eddy scaling), the
-    Reynolds shear stress comes only from the modes' inclination and is
-    weaker than in the DNS, and where the vortex family alone exceeds the
-    target u' or w' its toroidal envelope is clipped to 0 (seen only below
-    y⁺ = 0.05, if at all).
+    Mean: U⁺(y⁺) by Reichardt's law. Fluctuations: the sum of the
+    SCALE_FAMILIES (:class:`_ScaleFamily`), attached eddies whose wavelengths
+    grow with their height and whose envelopes share out the wall distance
+    smoothly; each family is frozen and convected at U⁺ of its centre height
+    (at least MIN_CONVECTION_PLUS, Taylor). The envelopes scale the
+    *potentials*, so ∇·u' = 0 holds identically (g enters with its exact
+    derivative g′), and they are fitted so that the x-z plane averages of
+    u'², v'², w'² and u'v' equal the Lee & Moser profiles at every height
+    (exact for the realised modes; within 2 % where a family's window starts,
+    and its poloidal part alone exceeds its share of u'² or w'², so that the
+    toroidal envelope is rounded to a small positive value, SMOOTHING). Within
+    a 1.5 mm window the profiles hold only as averages over realisations
+    (seeds): the largest structures are wider than the window. The envelopes
+    are C² cubic splines in ξ = ln(1 + y⁺), so the velocity is C¹ and RK4 keeps
+    its order.
 
     Physical mapping (thesis §3.2.2): the wall at z = ``wall_z_um``, half
     height δ, viscous length δ_ν = δ/Re_τ, u_τ = ν/δ_ν, U_b = 24.10 u_τ.
@@ -280,7 +595,6 @@ class SyntheticChannelFlow:
         nu_m2_s: float = 1.0e-6,
         wall_z_um: float = -900.0,
         modes_per_axis: int = 4,
-        convection_plus: float = 10.0,
         single_precision: bool = True,
     ) -> None:
         if not (re_tau > 0 and half_height_um > 0 and nu_m2_s > 0 and modes_per_axis >= 1):
@@ -289,34 +603,20 @@ class SyntheticChannelFlow:
         self.half_height_um = float(half_height_um)
         self.nu_um2_s = float(nu_m2_s) * 1e12
         self.wall_z_um = float(wall_z_um)
-        self.convection_plus = float(convection_plus)
         rng = np.random.default_rng(int(seed))
-        n = int(modes_per_axis)
-        self.vortices, self.streaks, self.spanwise = (
-            _ModeFamily(rng, n, *FAMILY_BANDS[name], weight, TILT_DEG)
-            for name, weight in (("vortices", lambda k, q: 1.0 / (k**2 + q**2)),
-                                 ("streaks", lambda k, q: 1.0 / q), ("spanwise", lambda k, q: 1.0 / k))
-        )
-        v, f = self.vortices, self.vortices.potential
-        f_x, f_z = v.dx(f), v.dz(f)
-        f_xy, f_zy = v.dy(f_x), v.dy(f_z)
-        v1 = -(v.dx(f_x) + v.dz(f_z))
-        s, g = self.streaks, self.streaks.potential
-        p, h = self.spanwise, self.spanwise.potential
-        # u = g'f_x + g f_xy, v = g v1, w = g'f_z + g f_zy; toroidal u = −h ∂G/∂z, w = h ∂G/∂x.
-        self._fields = _FourierFields(
-            [v, s, p],
-            [[f_x, f_xy, v1, f_z, f_zy], [-s.dz(g), s.dx(g)], [-p.dz(h), p.dx(h)]],
-            np.float32 if single_precision else np.float64,
-        )
-
-        m = _mean_product
-        self._v_norm = math.sqrt(m(v1, v1))
-        self._vortex_u = np.array([[m(f_x, f_x), m(f_x, f_xy)], [m(f_xy, f_x), m(f_xy, f_xy)]])
-        self._vortex_w = np.array([[m(f_z, f_z), m(f_z, f_zy)], [m(f_zy, f_z), m(f_zy, f_zy)]])
-        gs_u, gs_w = m(s.dz(g), s.dz(g)), m(s.dx(g), s.dx(g))
-        gt_u, gt_w = m(p.dz(h), p.dz(h)), m(p.dx(h), p.dx(h))
-        self._toroidal = np.array([[gs_u, gt_u], [gs_w, gt_w]])
+        xi = np.linspace(0.0, math.log1p(RMS_FIT_Y_PLUS_MAX), _ENVELOPE_NODES)
+        windows = _windows(xi)
+        dtype = np.float32 if single_precision else np.float64
+        self.families = [
+            _ScaleFamily(rng, int(modes_per_axis), scale,
+                         max(MIN_CONVECTION_PLUS, float(mean_velocity_plus(np.array(centre)))), window, xi, dtype)
+            for (centre, scale), window in zip(SCALE_FAMILIES, windows)
+        ]
+        self._xi = xi
+        self._mean = CubicTable.fit(float(xi[1] - xi[0]), mean_velocity_plus(np.expm1(xi)))
+        # ξ range where each family's window is non-zero (the others need no evaluation there).
+        self._active = [(float(xi[w > 0].min()) if w[0] == 0 else -np.inf,
+                         float(xi[w > 0].max()) if w[-1] == 0 else np.inf) for w in windows]
 
     # ----------------------------------------------------------------- scales
     @property
@@ -339,28 +639,15 @@ class SyntheticChannelFlow:
         return self.half_height_um / self.bulk_velocity_um_s
 
     # ----------------------------------------------------------------- field
-    def envelopes(self, y_plus: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """g, g', h_s, h_t at wall distances y⁺ (see the class docstring)."""
-        u_rms, v_rms, w_rms, v_slope = rms_plus(y_plus)
-        g, dg = v_rms / self._v_norm, v_slope / self._v_norm
-        a, b = self._vortex_u, self._vortex_w
-        rest_u = u_rms**2 - (dg * dg * a[0, 0] + 2 * g * dg * a[0, 1] + g * g * a[1, 1])
-        rest_w = w_rms**2 - (dg * dg * b[0, 0] + 2 * g * dg * b[0, 1] + g * g * b[1, 1])
-        (su, tu), (sw, tw) = self._toroidal
-        det = su * tw - tu * sw
-        h_s2 = (rest_u * tw - tu * rest_w) / det
-        h_t2 = (su * rest_w - sw * rest_u) / det
-        return g, dg, np.sqrt(np.clip(h_s2, 0.0, None)), np.sqrt(np.clip(h_t2, 0.0, None))
-
     def fluctuations_plus(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, t: float) -> np.ndarray:
-        """(u', v', w')⁺ (N, 3) in the wall frame at wall-unit x, y (from the wall), z and t⁺."""
-        above = y > 0.0
-        g, dg, h_s, h_t = self.envelopes(y)
-        fv, fs, ft = self._fields.evaluate(np.column_stack([x - self.convection_plus * t, y, z]))
-        u = dg * fv[:, 0] + g * fv[:, 1] + h_s * fs[:, 0] + h_t * ft[:, 0]
-        v = g * fv[:, 2]
-        w = dg * fv[:, 3] + g * fv[:, 4] + h_s * fs[:, 1] + h_t * ft[:, 1]
-        return np.where(above[:, None], np.column_stack([u, v, w]), 0.0)
+        """(u', v', w')⁺ (N, 3) in the wall frame at wall-unit x, y (from the wall), z and t⁺; 0 for y ≤ 0."""
+        out = np.zeros((len(x), 3))
+        xi = np.log1p(np.maximum(y, 0.0))
+        for family, (low, high) in zip(self.families, self._active):
+            index = np.flatnonzero((y > 0.0) & (xi > low) & (xi < high))
+            if index.size:
+                family.add_velocity_plus(x[index] - family.convection_plus * t, y[index], z[index], index, out)
+        return out
 
     def velocity_um_s(self, points_um: np.ndarray, t_s: float) -> np.ndarray:
         p = np.asarray(points_um, dtype=np.float64)
@@ -373,7 +660,7 @@ class SyntheticChannelFlow:
         t_plus = t_s * self.friction_velocity_um_s / scale
         fluct = self.fluctuations_plus(x, y, z, t_plus)
         out = np.empty_like(p)
-        out[:, 0] = mean_velocity_plus(y) + fluct[:, 0]
+        out[:, 0] = self._mean(np.log1p(np.maximum(y, 0.0)))[0][:, 0] + fluct[:, 0]
         out[:, 1] = fluct[:, 2]  # spanwise
         out[:, 2] = fluct[:, 1]  # wall-normal
         out *= self.friction_velocity_um_s

@@ -116,6 +116,23 @@ class FIMicGeometry:
                     f"view subset {list(self.selected)} is empty or names views that are not used "
                     f"lenses ({bad}); choose from {sorted(used)}"
                 )
+            repeated = sorted({n for n in self.selected if self.selected.count(n) > 1})
+            if repeated:
+                raise CalibrationError(f"view subset {list(self.selected)} names view(s) {repeated} more than "
+                                       "once; give each view once")
+        if self.binning == 1:
+            self._check_on_sensor()
+
+    def _check_on_sensor(self) -> None:
+        """Every used lens's centre lies on the sensor (:meth:`crop` checks that its whole EI does)."""
+        h, w = self.sensor_shape
+        for v in self.views:
+            if v.used and not (0 <= v.b_x <= w - 1 and 0 <= v.b_y <= h - 1):
+                raise CalibrationError(
+                    f"view {v.number}: lens centre (b_x, b_y) = ({v.b_x:.1f}, {v.b_y:.1f}) px lies outside the "
+                    f"{w} × {h} px sensor; fix b_x, b_y (px on the sensor) in the calibration, or mark the lens "
+                    "used=false"
+                )
 
     # ----------------------------------------------------------------- build
     @classmethod
@@ -231,6 +248,12 @@ class FIMicGeometry:
             )
         ou, ov = (int(c) for c in self.ei_origin(view))
         n = self.ei_size_px
+        h, w = self.sensor_shape
+        if not (0 <= ou <= w - n and 0 <= ov <= h - n):
+            raise CalibrationError(
+                f"view {view.number}: its {n}-px elemental image at column {ou}, row {ov} extends past the "
+                f"{w} × {h} px sensor; move its lens centre (b_x, b_y) = ({view.b_x:.1f}, {view.b_y:.1f}) px inward"
+            )
         return sensor_image[..., ov : ov + n, ou : ou + n]
 
     def ray(self, view: View, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -321,23 +344,30 @@ class FIMicGeometry:
                 df.itertuples(), used, numeric["a_x"], numeric["a_y"], numeric["b_x"], numeric["b_y"]
             )
         )
-        return cls(views=views, px_per_um=float(numeric["px_per_um"].iloc[0]), **kwargs)
+        try:
+            return cls(views=views, px_per_um=float(numeric["px_per_um"].iloc[0]), **kwargs)
+        except CalibrationError as exc:
+            raise CalibrationError(f"calibration file {path}: {exc}") from None
 
 
 def parse_views(text: str | Sequence[int] | None) -> tuple[int, ...] | None:
-    """Parse a view list such as ``"1-6,9,10,11,13-19"`` (thesis Table 4.2 notation)."""
+    """Parse a view list such as ``"1-6,9,10,11,13-19"`` (thesis Table 4.2 notation); each view at most once."""
     if text is None or (isinstance(text, str) and text.strip().lower() in ("", "all")):
         return None
-    if not isinstance(text, str):
-        return tuple(int(n) for n in text)
     numbers: list[int] = []
-    for part in text.replace(" ", "").split(","):
-        try:
-            if "-" in part:
-                lo, hi = (int(p) for p in part.split("-"))
-                numbers.extend(range(lo, hi + 1))
-            else:
-                numbers.append(int(part))
-        except ValueError:
-            raise CalibrationError(f"cannot read view list {text!r}: write e.g. '9,10,11' or '1-6,9'") from None
+    if not isinstance(text, str):
+        numbers = [int(n) for n in text]
+    else:
+        for part in text.replace(" ", "").split(","):
+            try:
+                if "-" in part:
+                    lo, hi = (int(p) for p in part.split("-"))
+                    numbers.extend(range(lo, hi + 1))
+                else:
+                    numbers.append(int(part))
+            except ValueError:
+                raise CalibrationError(f"cannot read view list {text!r}: write e.g. '9,10,11' or '1-6,9'") from None
+    repeated = sorted({n for n in numbers if numbers.count(n) > 1})
+    if repeated:
+        raise CalibrationError(f"view list {text!r} names view(s) {repeated} more than once; give each view once")
     return tuple(numbers)

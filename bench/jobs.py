@@ -7,6 +7,12 @@ the method reports and the final volumes. :func:`execute_jobs` runs pending
 jobs in this process (``workers = 1``), in a process pool, or as Ray tasks;
 each worker re-resolves its job from plain data (:class:`JobSpec`) and
 refuses to run when the code there resolves it to another key.
+
+Every job is computed into the job cache of the results root
+(:func:`bench.results.job_cache`) under its lock, then linked into the run
+folder: a job any earlier run computed is only linked, and two runs at the
+same time split the jobs (one process waits for, or first skips, a job
+another holds, then links what it stored).
 """
 
 from __future__ import annotations
@@ -14,8 +20,10 @@ from __future__ import annotations
 import functools
 import importlib
 import json
+import multiprocessing
 import os
 import socket
+import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
@@ -149,13 +157,13 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
     return JobResult(columns, values, recon if ok else None, trace, tables, declared)
 
 
-def store_job(store: ResultStore, plan: "Plan", job: "Job", problem: Problem, truth: Truth, dataset_path: Path,
-              metrics: list[Any], progress: bool, extra: Mapping[str, Any] | None = None) -> JobResult:
-    """Run one job, write its artifacts and then its rows (``extra`` columns added to each row)."""
+def store_job(cache: ResultStore, plan: "Plan", job: "Job", problem: Problem, truth: Truth, dataset_path: Path,
+              metrics: list[Any], progress: bool) -> JobResult:
+    """Run one job and write it into the job cache: artifacts, then its rows (without run columns)."""
     result = run_job(job, problem, truth, metrics, progress=progress)
     for warning in result.columns["metric_warnings"].splitlines():
         tqdm.write(f"warning: {job.method.name} on {job.dataset.name}: {warning}")
-    store.write_artifacts(
+    cache.write_artifacts(
         job.key,
         volumes=result.recon.volumes if result.recon is not None else None,
         truth=truth.volumes,
@@ -166,7 +174,6 @@ def store_job(store: ResultStore, plan: "Plan", job: "Job", problem: Problem, tr
         error=result.trace,
     )
     shared = {
-        "run_id": plan.run_id,
         "job_key": job.key,
         "method": job.method.name,
         "params": job.method.params_json,
@@ -174,19 +181,25 @@ def store_job(store: ResultStore, plan: "Plan", job: "Job", problem: Problem, tr
         "dataset_params": job.dataset.params_json,
         "dataset_key": job.dataset.key,
         "dataset_path": str(dataset_path),
-        "profile": plan.profile,
         "views": ",".join(map(str, plan.views)) if plan.views is not None else "all",
         "binning": plan.binning,
+        "calibration": plan.calibration,
+        "calibration_hash": plan.calibration_hash,
+        "code_version": job.code_version,
         "normalisation": _normalisation(metrics),
         "metric_params": json.dumps({m.name: params_dict(m.params) for m in metrics}, sort_keys=True),
-        **(extra or {}),
     }
     rows = [
         {**shared, "instant": i, "t_s": float(problem.times_s[i]), **result.values[i], **result.columns}
         for i in range(problem.n_instants)
     ]
-    store.write_job(job.key, rows)
+    cache.write_part(job.key, rows)
     return result
+
+
+def run_columns(plan: "Plan", extra: Mapping[str, Any]) -> dict[str, Any]:
+    """The columns a run adds to every row of a job it links: ``run_id``, ``profile`` and ``extra``."""
+    return {"run_id": plan.run_id, "profile": plan.profile, **extra}
 
 
 # --------------------------------------------------------------------- executors
@@ -215,10 +228,11 @@ class JobSpec:
     views: tuple[int, ...] | None
     profile: str
     device: str
-    run_dir: str
+    calibration: str
+    cache_dir: str
     dataset_path: str
     job_key: str
-    extra: dict[str, Any]
+    since: float
 
 
 @functools.lru_cache(maxsize=2)
@@ -228,20 +242,37 @@ def _cached_case(path: str, views: tuple[int, ...] | None, binning: int) -> tupl
     return load_case(Path(path), views=views, binning=binning)
 
 
-def execute(spec: JobSpec) -> str:
-    """Run one job from its spec in whatever process this is; return its job key."""
+def _compute_once(cache: ResultStore, key: str, since: float, compute: Callable[[], object]) -> bool:
+    """With the job's lock held: ``compute()`` it into the cache unless the cache has it whole (ok, or stored
+    after ``since`` by a run beside this one). True when computed here."""
+    status = cache.job_status(key)
+    stored_meanwhile = status is not None and cache.part_path(key).stat().st_mtime >= since
+    if status == "ok" or stored_meanwhile:
+        return False
+    compute()
+    return True
+
+
+def execute(spec: JobSpec) -> tuple[str, bool]:
+    """Run one job from its spec into the job cache, in whatever process this is (waiting for its lock);
+    (job key, computed here)."""
     from bench import registry as plugin_registry
     from bench.runner import make_plan
 
     plan = make_plan(plugin_registry.default_registry(), methods=spec.method, datasets=spec.dataset,
-                     profile=spec.profile, assignments=list(spec.assignments), views=spec.views, device=spec.device)
+                     profile=spec.profile, assignments=list(spec.assignments), views=spec.views, device=spec.device,
+                     calibration=Path(spec.calibration) if spec.calibration else None)
     job = plan.jobs()[0]
     if job.key != spec.job_key:
         raise BenchError(f"job {spec.job_key} resolves to {job.key} on this worker: the code or plug-ins differ")
-    problem, truth = _cached_case(spec.dataset_path, plan.views, plan.binning)
-    store_job(ResultStore(Path(spec.run_dir)), plan, job, problem, truth, Path(spec.dataset_path),
-              metric_instances(plan), progress=False, extra=spec.extra)
-    return job.key
+    cache = ResultStore(Path(spec.cache_dir))
+
+    def compute() -> None:
+        problem, truth = _cached_case(spec.dataset_path, plan.views, plan.binning)
+        store_job(cache, plan, job, problem, truth, Path(spec.dataset_path), metric_instances(plan), progress=False)
+
+    with cache.lock(job.key):
+        return job.key, _compute_once(cache, job.key, spec.since, compute)
 
 
 def _limit_threads(threads: int) -> None:
@@ -264,16 +295,19 @@ def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
                          "the head node) or drop it to start a local one") from None
 
 
-def _run_pool(specs: list[JobSpec], workers: int, on_done: Callable[[str], None]) -> None:
+def _run_pool(specs: list[JobSpec], workers: int, on_done: Callable[[str, bool], None]) -> None:
+    """Run the jobs in fresh worker processes (spawned: forking after OpenMP, torch or numba threads ran here,
+    e.g. to build a dataset, can kill the child)."""
     threads = max(1, (os.cpu_count() or 1) // workers)
-    with ProcessPoolExecutor(max_workers=workers, initializer=_limit_threads, initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_limit_threads, initargs=(threads,)) as pool:
         futures = [pool.submit(execute, spec) for spec in specs]
         for future in as_completed(futures):
-            on_done(future.result())
+            on_done(*future.result())
 
 
 def _run_ray(specs: list[JobSpec], *, address: str | None, cpus_per_job: float, workers: int,
-             on_done: Callable[[str], None]) -> None:
+             on_done: Callable[[str, bool], None]) -> None:
     """Run the jobs as Ray tasks; a CUDA job also asks for one GPU."""
     try:
         import ray
@@ -297,7 +331,7 @@ def _run_ray(specs: list[JobSpec], *, address: str | None, cpus_per_job: float, 
                    .remote(spec) for spec in specs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
-            on_done(ray.get(done[0]))
+            on_done(*ray.get(done[0]))
     finally:
         if started_here:
             ray.shutdown()
@@ -307,6 +341,7 @@ def execute_jobs(
     store: ResultStore,
     pending: list[Pending],
     *,
+    cache: ResultStore,
     data_root: Path,
     executor: str = "local",
     workers: int = 1,
@@ -315,42 +350,79 @@ def execute_jobs(
     progress: bool = True,
     ensure_dataset: Callable[..., Path] | None = None,
     load_case: LoadCase | None = None,
-    on_done: Callable[[str], None] = lambda key: None,
+    on_done: Callable[[str, bool], None] = lambda key, computed: None,
 ) -> None:
-    """Build each dataset once, then run every pending job (in order) and store it.
+    """Link the pending jobs ``cache`` holds, build each dataset the others need once, then run those.
 
-    ``executor = "local"`` with one worker runs in this process and loads each
-    case once (``ensure_dataset`` and ``load_case`` default to
-    :mod:`bench.dataset_store`); more workers use a process pool; ``"ray"``
+    Jobs are computed into ``cache`` and then linked into ``store`` (by
+    this process only: a run folder appears with its first finished job).
+    ``on_done(key, computed)`` follows every job (``computed`` False when it
+    came from the cache). ``executor = "local"`` with one worker runs in this
+    process and loads each case once, skipping a job another process holds
+    until the others are done (``ensure_dataset`` and ``load_case`` default
+    to :mod:`bench.dataset_store`); more workers use a process pool; ``"ray"``
     submits Ray tasks (a local instance, or the cluster at ``address``).
     """
+    since = time.time()
+
+    def link(item: Pending, computed: bool) -> None:
+        """Copy a job from the cache into the run folder (with its lock held: another run may link it too)."""
+        store.link_job(cache, item.job.key, run_columns(item.plan, item.extra))
+        on_done(item.job.key, computed)
+
+    def link_locked(key: str, computed: bool) -> None:
+        with cache.lock(key):
+            link(by_key[key], computed)
+
+    by_key = {item.job.key: item for item in pending}
+    todo = []
+    for item in pending:
+        if cache.job_status(item.job.key) == "ok":
+            link_locked(item.job.key, False)
+        else:
+            todo.append(item)
+    if not todo:
+        return
     dataset_store = importlib.import_module("bench.dataset_store")
     ensure_dataset = ensure_dataset or dataset_store.ensure_dataset
     load_case = load_case or dataset_store.load_case
     paths: dict[str, Path] = {}
-    for item in pending:
-        dataset = item.job.dataset
+    for item in todo:
+        dataset, calibration = item.job.dataset, item.plan.calibration
         if dataset.key not in paths:
+            options = {"calibration": Path(calibration)} if calibration else {}
             paths[dataset.key] = Path(ensure_dataset(dataset.name, root=Path(data_root),
                                                      overrides=dict(dataset.overrides),
-                                                     profile=item.plan.profile, progress=progress))
+                                                     profile=item.plan.profile, progress=progress, **options))
     if executor == "local" and workers <= 1:
         cases: dict[tuple, tuple[Problem, Truth]] = {}
-        for item in pending:
+
+        def compute(item: Pending) -> None:
             plan, job = item.plan, item.job
             path = paths[job.dataset.key]
             key = (str(path), plan.views, plan.binning)
             if key not in cases:
                 cases.clear()
                 cases[key] = load_case(path, views=plan.views, binning=plan.binning)
-            problem, truth = cases[key]
-            store_job(store, plan, job, problem, truth, path, metric_instances(plan), progress, item.extra)
-            on_done(job.key)
+            store_job(cache, plan, job, *cases[key], path, metric_instances(plan), progress)
+
+        def finish(item: Pending, wait: bool) -> bool:
+            """Compute (or find) ``item`` under its lock and link it; False when ``wait`` is False and another
+            process holds the lock."""
+            with cache.lock(item.job.key, wait=wait) as held:
+                if held:
+                    link(item, _compute_once(cache, item.job.key, since, lambda: compute(item)))
+            return held
+
+        held_elsewhere = [item for item in todo if not finish(item, wait=False)]
+        for item in held_elsewhere:
+            finish(item, wait=True)
         return
     specs = [JobSpec(item.job.method.name, item.job.dataset.name, item.assignments(), item.plan.views,
-                     item.plan.profile, item.job.device, str(store.run_dir), str(paths[item.job.dataset.key]),
-                     item.job.key, dict(item.extra)) for item in pending]
+                     item.plan.profile, item.job.device, item.plan.calibration, str(cache.run_dir),
+                     str(paths[item.job.dataset.key]), item.job.key, since)
+             for item in todo]
     if executor == "ray":
-        _run_ray(specs, address=address, cpus_per_job=cpus_per_job, workers=workers, on_done=on_done)
+        _run_ray(specs, address=address, cpus_per_job=cpus_per_job, workers=workers, on_done=link_locked)
     else:
-        _run_pool(specs, workers, on_done)
+        _run_pool(specs, workers, link_locked)

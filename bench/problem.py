@@ -50,11 +50,51 @@ class EvalGrid:
 
 @dataclass(frozen=True)
 class Beamlet:
-    """A tagged line along z through (x_um, y_um) at t = 0, Gaussian FWHM ``fwhm_um``."""
+    """A tagged line at t = 0 with a Gaussian profile of FWHM ``fwhm_um`` across its axis.
+
+    The axis passes through (x_um, y_um) at the depth ``z_centre_um`` (the
+    middle of ``z_range_um``, or z = 0 without one) and is inclined by
+    ``tilt_deg`` to the optical axis z, towards the azimuth ``azimuth_deg``
+    (from +x towards +y). ``z_range_um`` is the z extent of the axis (its
+    ends); None leaves it to the beamlet array (thesis: z ∈ [−900, 900] µm).
+    Defaults: a line along z (thesis Table 3.2).
+    """
 
     x_um: float
     y_um: float
     fwhm_um: float = 90.0
+    tilt_deg: float = 0.0
+    azimuth_deg: float = 0.0
+    z_range_um: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.z_range_um is not None:  # JSON gives a list
+            object.__setattr__(self, "z_range_um", (float(self.z_range_um[0]), float(self.z_range_um[1])))
+
+    @property
+    def z_centre_um(self) -> float:
+        """Depth at which the axis passes through (x_um, y_um), µm."""
+        return 0.0 if self.z_range_um is None else 0.5 * (self.z_range_um[0] + self.z_range_um[1])
+
+    @property
+    def direction(self) -> np.ndarray:
+        """Unit vector (3,) along the axis, pointing to +z."""
+        tilt, azimuth = np.radians(self.tilt_deg), np.radians(self.azimuth_deg)
+        return np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+
+    @property
+    def length_um(self) -> float:
+        """Length of the axis between its ends, µm (inf without a z range)."""
+        if self.z_range_um is None:
+            return float("inf")
+        return (self.z_range_um[1] - self.z_range_um[0]) / float(np.cos(np.radians(self.tilt_deg)))
+
+    def centre_um(self, z_um: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
+        """(x, y) of the axis at depth ``z_um`` (µm, scalar or array) at t = 0."""
+        d = self.direction
+        dz = np.asarray(z_um, dtype=np.float64) - self.z_centre_um
+        x, y = self.x_um + dz * d[0] / d[2], self.y_um + dz * d[1] / d[2]
+        return (float(x), float(y)) if np.ndim(z_um) == 0 else (x, y)
 
 
 @dataclass

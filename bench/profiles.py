@@ -109,11 +109,13 @@ def profile_fwhm(x_um: np.ndarray, values: np.ndarray, beamlet: Beamlet, *, sear
 
 
 def beamlet_at(truth: Truth, beamlet: Beamlet, instant: int, z_um: float) -> Beamlet:
-    """The beamlet's centre at depth ``z_um`` and ``instant``: advected from t₀ by the true flow when known."""
+    """The beamlet's centre at depth ``z_um`` and ``instant`` (its axis at t₀, ``Beamlet.centre_um``, advected
+    by the true flow when known), as an untilted :class:`Beamlet` through that point."""
+    x, y = beamlet.centre_um(z_um)
     if instant == 0 or truth.flow_map is None:
-        return beamlet
-    d = truth.displacement_um(np.array([[beamlet.x_um, beamlet.y_um, z_um]]), 0, instant)[0]
-    return Beamlet(beamlet.x_um + float(d[0]), beamlet.y_um + float(d[1]), beamlet.fwhm_um)
+        return Beamlet(x, y, beamlet.fwhm_um)
+    d = truth.displacement_um(np.array([[x, y, z_um]]), 0, instant)[0]
+    return Beamlet(x + float(d[0]), y + float(d[1]), beamlet.fwhm_um)
 
 
 def central_beamlet(beamlets: tuple[Beamlet, ...]) -> Beamlet | None:

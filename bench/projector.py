@@ -18,7 +18,12 @@ The forward and adjoint are gathers compiled with numba (rows of the images,
 respectively rows of the volume, run in parallel), so no two threads write
 the same element. The adjoint uses the same weights, so it is the exact
 transpose. An optional Gaussian point-spread function (σ in EI px) blurs the
-projections; it is symmetric (zero padding), so its adjoint is itself.
+projections; it is symmetric (zero padding), so its adjoint is itself. A
+depth-dependent PSF, σ per view and slice (:func:`bench.optics.psf_sigma_px`),
+is applied in bands of slices whose σ varies by less than ``PSF_BAND_PX``:
+each band is projected, blurred with each view's mean σ over the band (one
+σ for all views when theirs differ by less than ``PSF_BAND_PX``) and summed
+(the adjoint blurs, then back-projects each band).
 
 References
 ----------
@@ -44,6 +49,8 @@ from bench.problem import DEFAULT_BOUNDS_UM, EvalGrid
 _SNAP_PX = 1e-9
 # Image rows per forward task: the rows a block reads from one slice stay contiguous.
 _ROW_BLOCK = 16
+# Largest spread of a depth-dependent PSF's σ (px) within one band of slices blurred alike.
+PSF_BAND_PX = 0.2
 
 
 @njit(inline="always", cache=True)
@@ -165,7 +172,8 @@ class ShiftAddProjector:
         Measurement box ((x0, x1), (y0, y1), (z0, z1)) in µm.
     psf_sigma_px
         Standard deviation of an optional Gaussian blur of the projections,
-        in EI pixels (0: none).
+        in EI pixels (0: none): one number, or an array (n_views, nz) of σ
+        per view and slice (a depth-dependent PSF).
     """
 
     def __init__(
@@ -174,13 +182,12 @@ class ShiftAddProjector:
         nz: int,
         *,
         bounds_um=DEFAULT_BOUNDS_UM,
-        psf_sigma_px: float = 0.0,
+        psf_sigma_px: float | np.ndarray = 0.0,
     ) -> None:
-        if not (math.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
-            raise ParameterError(f"psf_sigma_px must be a finite number ≥ 0 px, not {psf_sigma_px!r}")
         self.geometry = geometry
         self.grid = recon_grid(geometry, nz, bounds_um)
-        self.psf_sigma_px = float(psf_sigma_px)
+        self.psf_sigma_px = psf_sigma_px if np.ndim(psf_sigma_px) else float(psf_sigma_px)
+        self._bands = _psf_bands(psf_sigma_px, len(geometry.used_views), self.grid.shape[0])
         self.views = geometry.used_views
         h = w = geometry.ei_size_px
         self.image_shape = (len(self.views), h, w)
@@ -220,20 +227,40 @@ class ShiftAddProjector:
             raise BenchError(f"{what} has shape {array.shape}; this projector expects {shape}")
         return array
 
-    def _blur(self, images: np.ndarray) -> np.ndarray:
-        """The PSF: a Gaussian of σ = ``psf_sigma_px`` over the last two axes, zero padded."""
-        if self.psf_sigma_px == 0:
+    def _blur(self, images: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """One band's PSF: view n of ``images`` (n, h, w) blurred by a Gaussian of σ ``sigma[n]`` (zero padded)."""
+        if not sigma.any():
             return images
-        sigma = (0,) * (images.ndim - 2) + (self.psf_sigma_px, self.psf_sigma_px)
-        return gaussian_filter(images, sigma=sigma, mode="constant", cval=0.0)
+        if np.all(sigma == sigma[0]):
+            return gaussian_filter(images, sigma=(0, sigma[0], sigma[0]), mode="constant", cval=0.0)
+        return np.stack([gaussian_filter(image, sigma=s, mode="constant", cval=0.0) for image, s in zip(images, sigma)])
+
+    def _band_taps(self, dtype: np.dtype, index: int | None, k0: int, k1: int) -> tuple[np.ndarray, ...]:
+        """Kernel arguments of slices k0 … k1 − 1 (C-contiguous)."""
+        return tuple(np.ascontiguousarray(t[:, k0:k1]) for t in self._taps(dtype, index))
+
+    def _project(self, volume: np.ndarray, index: int | None) -> np.ndarray:
+        """A·x of all views (index None) or of view ``index`` (1, h, w), band by band."""
+        n = self.n_views if index is None else 1
+        total = None
+        for k0, k1, sigma in self._bands:
+            out = np.empty((n, *self.image_shape[1:]), dtype=volume.dtype)
+            _forward_kernel(volume[k0:k1], *self._band_taps(volume.dtype, index, k0, k1), out)
+            out = self._blur(out, sigma if index is None else sigma[index : index + 1])
+            total = out if total is None else total + out
+        return total
+
+    def _back_project(self, images: np.ndarray, index: int | None, out: np.ndarray) -> np.ndarray:
+        """Aᵀ·y of all views (index None) or of view ``index`` (images (1, h, w)) into ``out``, band by band."""
+        for k0, k1, sigma in self._bands:
+            blurred = self._blur(images, sigma if index is None else sigma[index : index + 1])
+            _adjoint_kernel(blurred, *self._band_taps(images.dtype, index, k0, k1), out[k0:k1])
+        return out
 
     # ------------------------------------------------------------ operator
     def forward(self, volume: np.ndarray) -> np.ndarray:
         """A·x: EIs (n_views, h, w) of a volume (nz, ny, nx), float32."""
-        volume = self._check(volume, self.shape, "volume")
-        out = np.empty(self.image_shape, dtype=volume.dtype)
-        _forward_kernel(volume, *self._taps(volume.dtype, None), out)
-        return self._blur(out)
+        return self._project(self._check(volume, self.shape, "volume"), None)
 
     def adjoint(self, images: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
         """Aᵀ·y: back-projection of EIs (n_views, h, w) into a volume (nz, ny, nx).
@@ -241,24 +268,17 @@ class ShiftAddProjector:
         ``out``, a C-contiguous array of the volume's shape and the images'
         dtype, is overwritten and returned (saves an allocation per call).
         """
-        images = self._blur(self._check(images, self.image_shape, "images"))
-        out = self._out(out, images.dtype)
-        _adjoint_kernel(images, *self._taps(images.dtype, None), out)
-        return out
+        images = self._check(images, self.image_shape, "images")
+        return self._back_project(images, None, self._out(out, images.dtype))
 
     def forward_view(self, volume: np.ndarray, index: int) -> np.ndarray:
         """A_n·x: the EI (h, w) of view ``index`` (position in ``geometry.used_views``)."""
-        volume = self._check(volume, self.shape, "volume")
-        out = np.empty((1, *self.image_shape[1:]), dtype=volume.dtype)
-        _forward_kernel(volume, *self._taps(volume.dtype, index), out)
-        return self._blur(out[0])
+        return self._project(self._check(volume, self.shape, "volume"), index)[0]
 
     def adjoint_view(self, image: np.ndarray, index: int, *, out: np.ndarray | None = None) -> np.ndarray:
         """A_nᵀ·y: back-projection of the EI (h, w) of view ``index`` into a volume."""
-        image = self._blur(self._check(image, self.image_shape[1:], "image"))
-        out = self._out(out, image.dtype)
-        _adjoint_kernel(image[None], *self._taps(image.dtype, index), out)
-        return out
+        image = self._check(image, self.image_shape[1:], "image")
+        return self._back_project(image[None], index, self._out(out, image.dtype))
 
     def _out(self, out: np.ndarray | None, dtype: np.dtype) -> np.ndarray:
         if out is None:
@@ -297,28 +317,24 @@ class ShiftAddProjector:
         iu, wu0, wu1, iv, wv0, wv1 = self._taps(np.float64, index)
         h, w = self.image_shape[1:]
         nz, ny, nx = self.shape
-        rows = self._blur_profile(h)
-        cols = self._blur_profile(w)
-        return (
-            _back_project_profile(rows, iv[0], wv0[0], wv1[0], ny).astype(np.float32),
-            _back_project_profile(cols, iu[0], wu0[0], wu1[0], nx).astype(np.float32),
-        )
+        rows, cols = [], []
+        for k0, k1, sigma in self._bands:
+            band = slice(k0, k1)
+            rows.append(_back_project_profile(_blur_profile(h, sigma[index]), iv[0, band], wv0[0, band],
+                                              wv1[0, band], ny))
+            cols.append(_back_project_profile(_blur_profile(w, sigma[index]), iu[0, band], wu0[0, band],
+                                              wu1[0, band], nx))
+        return np.concatenate(rows).astype(np.float32), np.concatenate(cols).astype(np.float32)
 
     def view_ones_adjoint(self, index: int) -> np.ndarray:
         """A_nᵀ·1 (nz, ny, nx) of view ``index``."""
         r, c = self.view_sensitivity(index)
         return r[:, :, None] * c[:, None, :]
 
-    def _blur_profile(self, n: int) -> np.ndarray:
-        ones = np.ones(n)
-        if self.psf_sigma_px == 0:
-            return ones
-        return gaussian_filter1d(ones, self.psf_sigma_px, mode="constant", cval=0.0)
-
     # ------------------------------------------------------------ other forms
     def system_matrix(self, dtype: np.dtype = np.float32) -> scipy.sparse.csr_matrix:
         """A as a sparse matrix (n_views·h·w, nz·ny·nx) from the same bilinear weights (no PSF)."""
-        if self.psf_sigma_px:
+        if any(sigma.any() for *_, sigma in self._bands):
             raise BenchError("system_matrix holds the geometric weights only; build it with psf_sigma_px=0")
         n_views, h, w = self.image_shape
         nz, ny, nx = self.shape
@@ -348,6 +364,35 @@ class ShiftAddProjector:
     def project_torch(self, volume: torch.Tensor) -> torch.Tensor:
         """A·x for a torch tensor (nz, ny, nx); gradients flow back through Aᵀ."""
         return _Projection.apply(volume, self)
+
+
+def _blur_profile(n: int, sigma: float) -> np.ndarray:
+    """A unit profile of length n blurred by a Gaussian of σ px (zero padded)."""
+    ones = np.ones(n)
+    return gaussian_filter1d(ones, sigma, mode="constant", cval=0.0) if sigma > 0 else ones
+
+
+def _psf_bands(psf_sigma_px: float | np.ndarray, n_views: int, nz: int) -> list[tuple[int, int, np.ndarray]]:
+    """Bands (k0, k1, σ per view) of slices whose σ spreads by at most ``PSF_BAND_PX`` in every view.
+
+    A band's σ is each view's mean over its slices, or their common mean when
+    the views differ by at most ``PSF_BAND_PX``.
+    """
+    sigma = np.asarray(psf_sigma_px, dtype=np.float64)
+    if sigma.ndim == 0:
+        sigma = np.full((n_views, nz), float(sigma))
+    if sigma.shape != (n_views, nz) or not (np.isfinite(sigma).all() and (sigma >= 0).all()):
+        raise ParameterError(f"psf_sigma_px must be a finite number ≥ 0 px or such an array of shape "
+                             f"({n_views} views, {nz} slices), not {psf_sigma_px!r}")
+    bands, k0 = [], 0
+    for k in range(1, nz + 1):
+        if k == nz or np.ptp(sigma[:, k0 : k + 1], axis=1).max() > PSF_BAND_PX:
+            band = sigma[:, k0:k].mean(axis=1)
+            if np.ptp(band) <= PSF_BAND_PX:  # views alike within the tolerance: one σ, one blur call
+                band = np.full(n_views, band.mean())
+            bands.append((k0, k, band))
+            k0 = k
+    return bands
 
 
 def _back_project_profile(profile: np.ndarray, shift: np.ndarray, w0: np.ndarray, w1: np.ndarray, n: int) -> np.ndarray:

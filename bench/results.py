@@ -13,13 +13,23 @@ Layout::
 Every file is written to a temporary name in its folder and moved into place
 with :func:`os.replace`, so a reader sees a whole file or none, and a run
 killed at any moment leaves only complete parts. A job's part is written
-after its artifacts: a part file means the job is done.
+after its artifacts: a part file means the job is done. A run folder (its
+``run.json``) is created by its first write: with its first finished job.
+
+The job cache ``<results-root>/jobs/`` has the same ``parts/`` and
+``artifacts/`` layout, by job key, without ``run.json`` (so it is no run):
+a job is computed once into it, under the lock ``jobs/locks/<job-key>.lock``,
+and :meth:`ResultStore.link_job` copies it into every run folder that
+includes it (artifacts as hard links where the file system allows), adding
+that run's own columns (``run_id``, ``profile``, a sweep's study labels).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
+from contextlib import AbstractContextManager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -30,12 +40,14 @@ from skimage.transform import resize
 
 from bench.columns import Column, from_dicts
 from bench.errors import BenchError
+from bench.files import exclusive
 from bench.problem import EvalGrid
 
 SCHEMA_VERSION = 2  # 2: engine-scored histories, declared columns (columns.json)
 MANIFEST = "run.json"
 RESULTS_FILE = "results.parquet"
 COLUMNS_FILE = "columns.json"
+JOBS_FOLDER = "jobs"  # the job cache under a results root
 ARTIFACT_SIZE = 64  # voxels: artifact volumes are at most 64³
 
 
@@ -75,21 +87,30 @@ def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
         np.savez_compressed(file, **arrays)
 
 
+def _link_or_copy(source: str, target: str) -> None:
+    """Hard-link ``source`` to ``target``, or copy it where links are impossible (another file system)."""
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
 def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 class ResultStore:
-    """Reads and writes one run folder; open it with :meth:`open`."""
+    """Reads and writes one run folder (open it with :meth:`open`) or the job cache (:func:`job_cache`)."""
 
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = Path(run_dir)
         self.parts_dir = self.run_dir / "parts"
         self.artifacts_root = self.run_dir / "artifacts"
+        self._manifest: str | None = None  # run.json to write before the first file, for an opened run
 
     @classmethod
     def open(cls, run_dir: Path, *, inputs: Mapping[str, Any] | None = None) -> "ResultStore":
-        """Open (creating if needed) a run folder written with this schema version.
+        """A run folder written with this schema version; it is created (with ``run.json``) by the first write.
 
         Raises :class:`BenchError` when the folder was written by another
         schema version or is not a run folder at all.
@@ -99,13 +120,18 @@ class ResultStore:
         if manifest.exists():
             store._check_manifest(manifest)
             return store
-        if store.parts_dir.exists() and any(store.parts_dir.glob("*.parquet")):
+        if has_jobs(store.run_dir):
             raise BenchError(f"{store.run_dir} holds results but no {MANIFEST}: use another --out folder")
-        text = json.dumps(
+        store._manifest = json.dumps(
             {"schema_version": SCHEMA_VERSION, "created": now_iso(), "inputs": dict(inputs or {})}, indent=2
         )
-        atomic_write(manifest, lambda p: p.write_text(text))
         return store
+
+    def _create(self) -> None:
+        """Write ``run.json`` of an opened run that has none yet (every write calls this first)."""
+        if self._manifest is not None:
+            text, self._manifest = self._manifest, None
+            atomic_write(self.run_dir / MANIFEST, lambda p: p.write_text(text))
 
     def _check_manifest(self, manifest: Path) -> None:
         try:
@@ -155,6 +181,7 @@ class ResultStore:
         ``velocity``) is written as ``<name>.parquet``; ``columns`` (the declared
         result columns, :mod:`bench.columns`) as ``columns.json``.
         """
+        self._create()
         folder = self.artifact_dir(job_key)
         folder.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, np.ndarray] = {
@@ -176,12 +203,38 @@ class ResultStore:
             atomic_write(folder / "error.txt", lambda p: p.write_text(error))
         return folder
 
-    def write_job(self, job_key: str, rows: list[Mapping[str, Any]]) -> Path:
-        """Store a finished job's rows (atomically) and rebuild ``results.parquet``."""
-        table = pd.DataFrame([dict(row) for row in rows])
+    def write_part(self, job_key: str, rows: list[Mapping[str, Any]] | pd.DataFrame) -> Path:
+        """Store a finished job's rows atomically (call after :meth:`write_artifacts`)."""
+        self._create()
+        table = pd.DataFrame(rows if isinstance(rows, pd.DataFrame) else [dict(row) for row in rows])
         table["schema_version"] = SCHEMA_VERSION
-        atomic_write(self.part_path(job_key), lambda p: table.to_parquet(p, index=False))
+        path = self.part_path(job_key)
+        atomic_write(path, lambda p: table.to_parquet(p, index=False))
+        return path
+
+    def write_job(self, job_key: str, rows: list[Mapping[str, Any]]) -> Path:
+        """:meth:`write_part`, then rebuild ``results.parquet``."""
+        self.write_part(job_key, rows)
         return self.rebuild()
+
+    def lock(self, job_key: str, *, wait: bool = True) -> AbstractContextManager[bool]:
+        """The exclusive lock of one job (:func:`bench.files.exclusive`): one process computes it."""
+        return exclusive(self.run_dir / "locks" / f"{job_key}.lock", wait=wait)
+
+    def link_job(self, source: "ResultStore", job_key: str, run_columns: Mapping[str, Any]) -> None:
+        """Copy a job stored in ``source`` (the job cache) into this store, with this run's ``run_columns``.
+
+        Artifacts are hard-linked (copied across file systems; the cache
+        replaces files, never rewrites them), then the part is written with
+        ``run_columns`` first and in place of the source's values.
+        """
+        self._create()
+        target = self.artifact_dir(job_key)
+        shutil.rmtree(target, ignore_errors=True)  # an earlier failed attempt's files (error.txt)
+        shutil.copytree(source.artifact_dir(job_key), target, copy_function=_link_or_copy)
+        rows = pd.read_parquet(source.part_path(job_key))
+        run = pd.DataFrame([dict(run_columns)] * len(rows))
+        self.write_part(job_key, pd.concat([run, rows.drop(columns=list(run_columns), errors="ignore")], axis=1))
 
     # ----------------------------------------------------------------- tables
     def read_parts(self) -> pd.DataFrame:
@@ -192,6 +245,7 @@ class ResultStore:
 
     def rebuild(self) -> Path:
         """Rewrite ``results.parquet`` as the concatenation of the parts."""
+        self._create()
         path = self.run_dir / RESULTS_FILE
         table = self.read_parts()
         atomic_write(path, lambda p: table.to_parquet(p, index=False))
@@ -217,3 +271,14 @@ def read_results(run_dir: str | Path) -> pd.DataFrame:
     store = ResultStore(run_dir)
     store._check_manifest(manifest)
     return store.read()
+
+
+def job_cache(results_root: str | Path) -> ResultStore:
+    """The job cache of a results root: ``<results_root>/jobs/`` (module docstring)."""
+    return ResultStore(Path(results_root) / JOBS_FOLDER)
+
+
+def has_jobs(run_dir: str | Path) -> bool:
+    """Whether the run folder holds at least one stored job (``parts/*.parquet``)."""
+    parts = Path(run_dir) / "parts"
+    return parts.is_dir() and any(parts.glob("*.parquet"))

@@ -2,11 +2,14 @@
 
 ``python -m bench run`` resolves a :class:`Plan` (plug-ins and their
 parameters for a profile, ``--set plugin.key=value`` overrides, the view
-subset and the image binning), names the run after a hash of those inputs
-and runs each job not yet stored. A job is keyed by a hash of its method,
-resolved parameters, dataset, views, binning and device: repeating a command
-computes nothing, an interrupted run resumes with the first unfinished job,
-and a job stored as failed is tried again.
+subset, the image binning and the calibration), names the run after a hash
+of those inputs and runs each job not yet stored. A job is keyed by a hash
+of its method, resolved parameters, dataset, views, binning, device,
+calibration, metric parameters and code version (the source files of the
+engine and of its plug-ins): repeating a command computes nothing, a job
+any earlier run under the same results folder computed is reused (the job
+cache, :mod:`bench.results`), an interrupted run resumes with the first
+unfinished job, and a job stored as failed is tried again.
 
 The pseudo plug-in ``problem`` holds what the runner itself sets up:
 ``problem.binning`` is the pixel binning of the elemental images (quick
@@ -16,7 +19,9 @@ profile 4, paper 1), e.g. ``--set problem.binning=2``.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
+import inspect
 import json
 import re
 from dataclasses import dataclass, field, fields
@@ -29,13 +34,17 @@ from tqdm.auto import tqdm
 from bench import registry as plugin_registry
 from bench.columns import Column
 from bench.errors import BenchError, ParameterError
-from bench.geometry import parse_views
+from bench.files import file_hash, writable_dir
+from bench.geometry import FIMicGeometry, parse_views
 from bench.jobs import Pending, execute_jobs
 from bench.leaderboard import leaderboard_text
 from bench.params import make_params, params_dict, parse_assignments
-from bench.results import ResultStore
+from bench.results import ResultStore, job_cache
 
 PROBLEM = "problem"
+ENGINE = Path(__file__).resolve().parent
+# Engine modules that only present results: left out of the code version, so editing them recomputes nothing.
+PRESENTATION = ("cli.py", "leaderboard.py", "report.py", "report_figures.py", "study.py", "sweep.py")
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,27 @@ def digest(value: Any) -> str:
 
 def _safe(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", text)
+
+
+@functools.lru_cache(maxsize=None)
+def _source_hash(path: Path) -> str:
+    return file_hash(path)
+
+
+@functools.lru_cache(maxsize=1)
+def engine_version() -> str:
+    """Hash (12 hex digits) of the engine's source files (``bench/**/*.py`` but :data:`PRESENTATION`)."""
+    files = sorted(p for p in ENGINE.rglob("*.py") if p.name not in PRESENTATION)
+    return digest({str(p.relative_to(ENGINE)): _source_hash(p) for p in files})
+
+
+def plugin_version(cls: type) -> str:
+    """Hash of a plug-in's source file (its qualified name when it has none)."""
+    try:
+        source = inspect.getsourcefile(cls)
+    except TypeError:
+        source = None
+    return _source_hash(Path(source)) if source else f"{cls.__module__}.{cls.__qualname__}"
 
 
 @dataclass(frozen=True)
@@ -89,12 +119,14 @@ class Choice:
 
 @dataclass(frozen=True)
 class Job:
-    """One (method, dataset) pair of a plan."""
+    """One (method, dataset) pair of a plan, scored by ``metrics``."""
 
     method: Choice
     dataset: Choice
     views: tuple[int, ...] | None
     binning: int
+    metrics: tuple[Choice, ...]
+    calibration_hash: str
 
     @property
     def device(self) -> str:
@@ -102,8 +134,15 @@ class Job:
         return str(getattr(self.method.params, "device", "cpu"))
 
     @property
+    def code_version(self) -> str:
+        """Hash of the source files that decide this job's rows: the engine, its method, dataset and metrics."""
+        plugins = [self.method, self.dataset, *sorted(self.metrics, key=lambda c: c.name)]
+        return digest([engine_version(), *(plugin_version(c.cls) for c in plugins)])
+
+    @property
     def key(self) -> str:
-        """``<method>-<dataset>-<hash>`` of method, resolved params, dataset key, views, binning, device."""
+        """``<method>-<dataset>-<hash>`` of method, resolved params, dataset key, views, binning, device,
+        calibration, metric parameters and code version."""
         inputs = {
             "method": self.method.name,
             "params": self.method.params_dict,
@@ -111,6 +150,9 @@ class Job:
             "views": list(self.views) if self.views is not None else None,
             "binning": self.binning,
             "device": self.device,
+            "calibration": self.calibration_hash,
+            "metrics": {c.name: c.params_dict for c in self.metrics},
+            "code": self.code_version,
         }
         return f"{_safe(self.method.name)}-{_safe(self.dataset.name)}-{digest(inputs)}"
 
@@ -125,6 +167,9 @@ class Plan:
     profile: str
     views: tuple[int, ...] | None
     binning: int
+    calibration: str = ""
+    """The calibration file rendering the datasets and handed to the methods ("": thesis Table 2.1)."""
+    calibration_hash: str = ""
 
     def inputs(self) -> dict[str, Any]:
         """JSON-ready inputs of the run (sorted by name so order on the command line does not matter)."""
@@ -139,6 +184,8 @@ class Plan:
             "profile": self.profile,
             "views": list(self.views) if self.views is not None else None,
             "binning": self.binning,
+            "calibration": self.calibration_hash,
+            "code": sorted(job.code_version for job in self.jobs()),
         }
 
     @property
@@ -147,7 +194,8 @@ class Plan:
 
     def jobs(self) -> list[Job]:
         """Dataset-major, so each dataset's problem is loaded once."""
-        return [Job(m, d, self.views, self.binning) for d in self.datasets for m in self.methods]
+        return [Job(m, d, self.views, self.binning, self.metrics, self.calibration_hash)
+                for d in self.datasets for m in self.methods]
 
 
 # --------------------------------------------------------------------- planning
@@ -203,14 +251,19 @@ def make_plan(
     assignments: list[str] | None = None,
     views: tuple[int, ...] | None = None,
     device: str = "cpu",
+    calibration: Path | None = None,
 ) -> Plan:
     """Resolve names and parameters; every metric of ``registry`` is computed.
 
     ``methods``/``datasets`` are comma-separated names (None: all). Methods
     whose ``Params`` have a ``device`` field get ``device`` unless ``--set``
-    gives one. Raises :class:`BenchError` for unknown names and
+    gives one. ``calibration`` is a calibration CSV (None: thesis Table
+    2.1); ``views`` must be used lenses of it, each once. Raises
+    :class:`BenchError` for unknown names, bad views or calibration and
     :class:`ParameterError` for bad overrides.
     """
+    geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else FIMicGeometry.default()
+    geometry.subset(views)
     selected = {"methods": _names(methods, "methods", registry), "datasets": _names(datasets, "datasets", registry)}
     routed = _route(assignments, selected, registry)
 
@@ -234,13 +287,16 @@ def make_plan(
         profile=profile,
         views=views,
         binning=problem.binning,
+        calibration=str(Path(calibration).resolve()) if calibration is not None else "",
+        calibration_hash=file_hash(Path(calibration)) if calibration is not None else "",
     )
 
 
 # --------------------------------------------------------------------- a run
 @dataclass
 class RunOutcome:
-    """What :func:`run` did: the run folder, the job keys computed and skipped, the plan's rows and columns."""
+    """What :func:`run` did: the run folder, the job keys computed here, reused from the job cache (computed
+    by another run) and skipped (already in the run folder), the plan's rows and columns."""
 
     run_dir: Path
     results_path: Path
@@ -248,6 +304,7 @@ class RunOutcome:
     skipped: list[str]
     table: pd.DataFrame
     columns: tuple[Column, ...] = ()
+    reused: list[str] = field(default_factory=list)
 
     @property
     def failed(self) -> bool:
@@ -266,28 +323,32 @@ def run(
 ) -> RunOutcome:
     """Run every job of ``plan`` not yet stored under ``out/<run-id>/`` (:func:`bench.jobs.execute_jobs`).
 
-    ``ensure_dataset(name, *, root, overrides, profile, progress) -> Path``
-    and ``load_case(path, *, views, binning) -> (Problem, Truth)`` default to
+    Jobs in the job cache ``out/jobs/`` are linked, not computed; the run
+    folder appears with its first finished job. ``ensure_dataset(name, *,
+    root, overrides, profile, progress[, calibration]) -> Path`` and
+    ``load_case(path, *, views, binning) -> (Problem, Truth)`` default to
     :mod:`bench.dataset_store`.
     """
-    store = ResultStore.open(Path(out) / plan.run_id, inputs=plan.inputs())
+    out = writable_dir(Path(out), "results folder", "choose another with --out DIR")
+    store = ResultStore.open(out / plan.run_id, inputs=plan.inputs())
     all_jobs = plan.jobs()
     skipped = [job.key for job in all_jobs if store.job_status(job.key) == "ok"]
     pending = [Pending(plan, job) for job in all_jobs if job.key not in skipped]
     computed: list[str] = []
+    reused: list[str] = []
     with tqdm(total=len(all_jobs), initial=len(skipped), desc="jobs", unit="job", disable=not progress,
               dynamic_ncols=True) as bar:
-        def done(key: str) -> None:
-            computed.append(key)
+        def done(key: str, here: bool) -> None:
+            (computed if here else reused).append(key)
             bar.update()
 
-        execute_jobs(store, pending, data_root=Path(data_root), workers=workers, progress=progress,
-                     ensure_dataset=ensure_dataset, load_case=load_case, on_done=done)
+        execute_jobs(store, pending, cache=job_cache(out), data_root=Path(data_root), workers=workers,
+                     progress=progress, ensure_dataset=ensure_dataset, load_case=load_case, on_done=done)
     results_path = store.rebuild()
     table = store.read()
     keys = [job.key for job in all_jobs]
     table = table[table["job_key"].isin(keys)].reset_index(drop=True) if len(table) else table
-    return RunOutcome(store.run_dir, results_path, computed, skipped, table, store.read_columns())
+    return RunOutcome(store.run_dir, results_path, computed, skipped, table, store.read_columns(), reused)
 
 
 def cli_run(args: argparse.Namespace) -> tuple[int, Path]:
@@ -301,10 +362,12 @@ def cli_run(args: argparse.Namespace) -> tuple[int, Path]:
         assignments=args.set,
         views=parse_views(args.views),
         device=args.device,
+        calibration=args.calibration,
     )
     outcome = run(plan, out=args.out, data_root=args.data, progress=not args.quiet,
                   workers=getattr(args, "workers", 1))
-    print(f"run {plan.run_id}: {len(outcome.computed)} job(s) computed, {len(outcome.skipped)} already stored")
+    print(f"run {plan.run_id}: {len(outcome.computed)} job(s) computed, {len(outcome.reused)} reused from "
+          f"earlier runs, {len(outcome.skipped)} already stored")
     print(leaderboard_text(outcome.table, outcome.columns))
     print(f"results: {outcome.results_path}")
     return (1 if outcome.failed else 0), outcome.run_dir

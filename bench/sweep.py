@@ -24,10 +24,13 @@ from tqdm.auto import tqdm
 
 from bench import registry as plugin_registry
 from bench import runner
+from bench.columns import ENGINE_COLUMNS
+from bench.errors import BenchError
+from bench.files import writable_dir
 from bench.geometry import FIMicGeometry, parse_views
-from bench.jobs import Pending, execute_jobs
-from bench.results import ResultStore
-from bench.study import Study, StudyError, load_study
+from bench.jobs import Pending, execute_jobs, metric_instances
+from bench.results import ResultStore, job_cache
+from bench.study import Study, dataset_instants, load_study
 
 
 def _assignments(overrides: dict[str, Any]) -> tuple[str, ...]:
@@ -44,17 +47,28 @@ class PlannedPoint:
     labels: dict[str, Any]
 
 
-def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_registry.Registry
-               ) -> list[PlannedPoint]:
-    """Every point resolved; bad keys or values raise before anything runs."""
+def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_registry.Registry,
+               calibration: Path | None = None) -> list[PlannedPoint]:
+    """Every point resolved and the study checked (module :mod:`bench.study`); raises before anything runs."""
+    study.check_plugins({kind: registry.names(kind) for kind in plugin_registry.KINDS})
+    geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else None
     planned = []
-    for point in study.points():
+    for point in study.points(geometry, registry.names("metrics")):
         assignments = _assignments(point.overrides)
-        plan = runner.make_plan(registry, methods=point.method, datasets=point.dataset, profile=profile,
-                                assignments=list(assignments), views=point.views, device=device)
+        try:
+            plan = runner.make_plan(registry, methods=point.method, datasets=point.dataset, profile=profile,
+                                    assignments=list(assignments), views=point.views, device=device,
+                                    calibration=calibration)
+        except BenchError as exc:
+            raise study.error(f"point {point.method} on {point.dataset} {point.labels}: {exc}") from None
+        instants = dataset_instants(plan.datasets[0].params)
+        if instants is not None:
+            study.check_instant(point.dataset, instants)
         planned.append(PlannedPoint(plan, plan.jobs()[0], assignments, point.labels))
     if not planned:
-        raise StudyError(f"study {study.name} expands to no points")
+        raise study.error("expands to no points")
+    declared = {c.name for m in metric_instances(planned[0].plan) for c in m.columns()}
+    study.check_metric(declared | {c.name for c in ENGINE_COLUMNS})
     return planned
 
 
@@ -85,8 +99,10 @@ def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
     """``python -m bench sweep STUDY``: (0 when every point succeeded, 1 when any failed; the run folder)."""
     study = load_study(args.study)
     registry = plugin_registry.default_registry()
-    planned = plan_sweep(study, profile=args.profile, device=args.device, registry=registry)
-    run_dir = Path(args.out) / sweep_id(study, args.profile, planned)
+    planned = plan_sweep(study, profile=args.profile, device=args.device, registry=registry,
+                         calibration=args.calibration)
+    out = writable_dir(Path(args.out), "results folder", "choose another with --out DIR")
+    run_dir = out / sweep_id(study, args.profile, planned)
     info = {"name": study.name, "title": study.title, "rows": study.rows, "columns": study.columns,
             "metric": study.metric, "instant": study.instant, "file": str(args.study)}
     store = ResultStore.open(run_dir, inputs={"study": info, "profile": args.profile, "device": args.device})
@@ -96,13 +112,21 @@ def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
         for point in planned if store.job_status(point.job.key) != "ok"
     ]
     skipped = len(planned) - len(pending)
+    computed: list[str] = []
+
+    def done(key: str, here: bool) -> None:
+        if here:
+            computed.append(key)
+        bar.update()
+
     with tqdm(total=len(planned), initial=skipped, desc=study.name, unit="job", disable=args.quiet) as bar:
-        execute_jobs(store, pending, data_root=Path(args.data), executor=args.executor, workers=args.workers,
-                     address=args.address, cpus_per_job=args.cpus_per_job, progress=not args.quiet,
-                     on_done=lambda _: bar.update())
+        execute_jobs(store, pending, cache=job_cache(out), data_root=Path(args.data), executor=args.executor,
+                     workers=args.workers, address=args.address, cpus_per_job=args.cpus_per_job,
+                     progress=not args.quiet, on_done=done)
     store.rebuild()
     table = store.read()
-    print(f"sweep {run_dir.name}: {len(pending)} job(s) computed, {skipped} already stored")
+    print(f"sweep {run_dir.name}: {len(computed)} job(s) computed, {len(pending) - len(computed)} reused from "
+          f"earlier runs, {skipped} already stored")
     print(f"{study.title}: {study.metric} at instant {study.instant}")
     print(study_table(study, table).to_string(float_format=lambda v: f"{v:.4g}"))
     failed = table[table["status"] != "ok"].drop_duplicates("job_key") if len(table) else table

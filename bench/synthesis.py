@@ -18,22 +18,28 @@ backward-advected voxel centres.
 
 from __future__ import annotations
 
+import math
 import time
+import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import pandas as pd
-from scipy.interpolate import RectBivariateSpline
+from numba import njit
 from scipy.ndimage import gaussian_filter
 from tqdm import tqdm
 
-from bench.beamlets import BeamletArray
+from bench.beamlets import BeamletArray, anchor_um, ends_um, normals
+from bench.camera import Camera
 from bench.errors import ParameterError
 from bench.flows import Flow, advect
 from bench.geometry import FIMicGeometry
+from bench.presets import apply_preset
 from bench.problem import EvalGrid
+from bench.resources import compute_threads
 
 
 @dataclass(frozen=True)
@@ -41,6 +47,9 @@ class SynthesisParams:
     """Parameters every synthetic dataset shares (defaults: thesis Table 3.2, Appendix 1).
 
     Dataset plug-ins extend this with their flow parameters and instants.
+    The beamlet grid is centred at (``beamlet_centre_x_um``, ``_y_um``) and
+    its axes cross the depth ``beamlet_centre_z_um`` there; lengths are
+    along the axes (see :meth:`bench.beamlets.BeamletArray.grid`).
     """
 
     seed: int = 0
@@ -49,12 +58,44 @@ class SynthesisParams:
     max_points: int = 400_000  # per beamlet
     beamlet_columns: int = 3  # along x (Table 3.2: 3 × 2)
     beamlet_rows: int = 2  # along y
-    beamlet_spacing_um: float = 500.0
-    beamlet_fwhm_um: float = 90.0
-    beamlet_length_um: float = 1800.0
+    beamlet_spacing_um: float = 500.0  # Table 3.2
+    beamlet_fwhm_um: float = 90.0  # Table 3.2
+    beamlet_length_um: float = 1800.0  # along the axis (Table 3.2: the depth of the volume)
+    beamlet_tilt_deg: float = 0.0  # axes to the optical axis z (thesis: 0, along z)
+    beamlet_azimuth_deg: float = 0.0  # direction of the tilt, from +x towards +y
+    beamlet_centre_x_um: float = 0.0
+    beamlet_centre_y_um: float = 0.0
+    beamlet_centre_z_um: float = 0.0
+    beamlet_layout: str = "parallel"  # or "crossing": a second family turned by crossing_angle_deg
+    crossing_angle_deg: float = 30.0  # between the two families of the crossing layout
+    crossing_shift_um: float = 0.0  # of the second family's grid along the azimuth (0: they cross at the anchors)
     grid: int = 256  # ground-truth voxels per axis (thesis §3.2.3)
     blur_sigma_px: float = 0.0  # Gaussian blur of the images, px (0: off)
-    map_stride: int = 1  # voxel stride of the exact inverse flow map in x, y (bicubic in between)
+    map_stride: int = 16  # coarsest voxel stride of the exact inverse flow map in x, y (refined where needed)
+    # --- imaging (docs/imaging.md): None takes the value of ``preset`` (bench/presets.py) ---
+    preset: str = "ideal"  # ideal, thesis, lab or low_light (docs/imaging.md)
+    renderer: str | None = None  # "exact" (deterministic quadrature) or "montecarlo" (the thesis' splatting)
+    contrast: str | None = None  # "bright" tags, or "bleached": dark tags on the dye's fluorescence
+    camera: bool | None = None  # counts with shot and read noise (False: noise-free, scaled to 16 bits)
+    photons_peak: float | None = None  # photons per px at the brightest tag pixel (bleached: of the dye)
+    background_fraction: float | None = None  # uniform stray light, in units of photons_peak
+    bleach_depth: float = 0.5  # bleached fraction of the dye at a beamlet's peak (assumed)
+    reference_frames: int = 10  # bleached: frames averaged into the untagged reference
+    quantum_efficiency: float = Camera.quantum_efficiency  # e⁻ per photon (sCMOS, docs/imaging.md)
+    read_noise_e: float = Camera.read_noise_e  # rms, e⁻
+    dark_offset_counts: float = Camera.dark_offset_counts
+    gain_counts_per_e: float = Camera.gain_counts_per_e
+    bit_depth: int = Camera.bit_depth
+    full_well_e: float = Camera.full_well_e
+    optics: str | None = None  # "fimic": depth-dependent Gaussian PSF of Table 2.1 (bench/optics.py), or "none"
+    focus_z_um: float = 0.0  # focal plane of the views
+    calibration_error_px: float | None = None  # RMS per-view offset error of the methods' calibration, px
+    calibration_tilt_error: float = 0.0  # RMS per-view slope error of a_x, a_y (dimensionless)
+    calibration_seed: int = 0
+    diffusion_um2_s: float | None = None  # tag diffusivity: σ² grows by 2DΔt (Rhodamine 6G: 414)
+    signal_ratio_t1: float = 1.0  # tag intensity at t1 over t0 (exponential in t)
+    slab_um: float = 10.0  # exact renderer: slab thickness along the beamlet axis
+    cross_nodes: int = 1  # exact renderer: 1, or 7-15 lattice pieces per axis of the cross-section
 
     def __post_init__(self) -> None:
         if self.batch_points < 1 or self.max_points < self.batch_points:
@@ -63,14 +104,62 @@ class SynthesisParams:
             raise ParameterError(f"tolerance must lie in (0, 1), not {self.tolerance}")
         if self.grid < 4 or self.blur_sigma_px < 0 or self.map_stride < 1:
             raise ParameterError("need grid ≥ 4, blur_sigma_px ≥ 0 and map_stride ≥ 1")
+        apply_preset(self)
+        beamlets = self.beamlet_array()
+        _check_inside(beamlets, self.eval_grid().bounds_um, self.beamlet_length_um)
+        if self.beamlet_layout == "crossing" and not len(self.crossings_um()):
+            raise ParameterError(
+                f"the crossing layout's families never meet inside the volume (angle {self.crossing_angle_deg}°, "
+                f"shift {self.crossing_shift_um} µm); set crossing_shift_um = 0 or raise crossing_angle_deg")
 
     def beamlet_array(self) -> BeamletArray:
         return BeamletArray.grid(columns=self.beamlet_columns, rows=self.beamlet_rows,
                                  spacing_um=self.beamlet_spacing_um, fwhm_um=self.beamlet_fwhm_um,
-                                 length_um=self.beamlet_length_um)
+                                 length_um=self.beamlet_length_um, tilt_deg=self.beamlet_tilt_deg,
+                                 azimuth_deg=self.beamlet_azimuth_deg,
+                                 centre_um=(self.beamlet_centre_x_um, self.beamlet_centre_y_um,
+                                            self.beamlet_centre_z_um),
+                                 layout=self.beamlet_layout, crossing_angle_deg=self.crossing_angle_deg,
+                                 crossing_shift_um=self.crossing_shift_um)
 
     def eval_grid(self) -> EvalGrid:
         return EvalGrid((self.grid,) * 3)
+
+    def crossings_um(self) -> np.ndarray:
+        """Crossings (n, 3) µm of beamlet axes at t = 0 inside the volume (empty for a parallel layout)."""
+        points = self.beamlet_array().crossings_um()
+        (x0, x1), (y0, y1), (z0, z1) = self.eval_grid().bounds_um
+        inside = np.all((points >= (x0, y0, z0)) & (points <= (x1, y1, z1)), axis=1)
+        return points[inside]
+
+
+def _check_inside(beamlets: BeamletArray, bounds_um: tuple[tuple[float, float], ...], length_um: float) -> None:
+    """Raise :class:`ParameterError` when an anchor or an end of a beamlet's axis lies outside the box."""
+    low, high = np.array([b[0] for b in bounds_um]), np.array([b[1] for b in bounds_um])
+    box = [list(b) for b in bounds_um]
+    for i, b in enumerate(beamlets.beamlets):
+        anchor = anchor_um(b)
+        if np.any(anchor < low) or np.any(anchor > high):
+            raise ParameterError(f"beamlet {i} is centred at {np.round(anchor, 1).tolist()} µm, outside the volume "
+                                 f"{box}; move it with beamlet_centre_x_um, _y_um, _z_um")
+    for i, b in enumerate(beamlets.beamlets):
+        ends = ends_um(b)
+        outside = np.any((ends < low - 1e-6) | (ends > high + 1e-6), axis=1)
+        if outside.any():
+            raise ParameterError(
+                f"beamlet {i} ends at {np.round(ends[outside][0], 1).tolist()} µm, outside the volume {box}; "
+                f"give beamlet_length_um ≤ {math.floor(_longest(beamlets, low, high))} (now {length_um:g}) "
+                f"or lower the tilt")
+
+
+def _longest(beamlets: BeamletArray, low: np.ndarray, high: np.ndarray) -> float:
+    """The longest axis length (µm) that keeps both ends of every beamlet inside [low, high]."""
+    longest = np.inf
+    for b in beamlets.beamlets:
+        anchor, d = anchor_um(b), np.abs(b.direction)
+        room = np.minimum(anchor - low, high - anchor)
+        longest = min(longest, float(np.min(2.0 * room[d > 0] / d[d > 0])))
+    return longest
 
 
 @dataclass
@@ -79,7 +168,8 @@ class Rendering:
 
     ``sensor`` is the full sensor (H, W); ``views`` the EI stack (n_views, n, n)
     in ``geometry.view_numbers`` order. ``history`` lists (points per beamlet,
-    normalised RMS change) after every batch from the second on.
+    normalised RMS change) after every batch from the second on (Monte Carlo;
+    the exact renderer, :mod:`bench.render_exact`, has none and 0 points).
     """
 
     sensor: np.ndarray
@@ -176,9 +266,55 @@ def render_instant(
     return Rendering(sensor, views, points, converged, history, time.perf_counter() - start)
 
 
+# The inverse flow map is computed exactly on a lattice and interpolated in between. Each slab takes the
+# coarsest stride of MAP_STRIDES (up to map_stride) whose interpolated map, tried on the slab's middle
+# level, is within MAP_TOLERANCE_UM of the exact one at the middle of every other cell near a beamlet
+# (E₀ > 1 % there, ends aside): 0.2 µm moves a 90 µm beamlet's truth by at most 0.3 % of its peak (its
+# steepest slope is 0.61/σ). Where an end face of a beamlet sweeps through a voxel, a map error this small
+# can still flip that voxel between inside and outside.
+MAP_TOLERANCE_UM = 0.2
+MAP_STRIDES = (32, 16, 8, 5, 3, 2, 1)
+
+
 def _lattice(n: int, stride: int) -> np.ndarray:
     """Indices 0, stride, 2·stride, … plus the last one n − 1."""
     return np.unique(np.append(np.arange(0, n, stride), n - 1))
+
+
+def _cubic_taps(n: int, lattice: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 4 lattice nodes (n, 4) around each index 0 … n − 1 and their cubic Lagrange weights (n, 4).
+
+    Local cubic interpolation is exact for cubic polynomials, so for
+    Poiseuille's parabola and the stagnation flow's map, linear in x and y.
+    """
+    interval = np.clip(np.searchsorted(lattice, np.arange(n), side="right") - 1, 0, len(lattice) - 2)
+    taps = np.clip(interval - 1, 0, len(lattice) - 4)[:, None] + np.arange(4)
+    nodes = lattice[taps].astype(np.float64)
+    at = np.arange(n, dtype=np.float64)[:, None]
+    weights = np.ones((n, 4))
+    for t in range(4):
+        for s in range(4):
+            if s != t:
+                weights[:, t] *= (at[:, 0] - nodes[:, s]) / (nodes[:, t] - nodes[:, s])
+    return taps, weights
+
+
+@njit(cache=True, nogil=True)
+def _upsample(coarse: np.ndarray, taps_y: np.ndarray, weights_y: np.ndarray, taps_x: np.ndarray,
+              weights_x: np.ndarray, out: np.ndarray) -> None:
+    """out[..., j, i] = Σ wy[j, s] wx[i, t] coarse[..., taps_y[j, s], taps_x[i, t]] (arrays (z, 3, y, x))."""
+    for k in range(coarse.shape[0]):
+        for c in range(coarse.shape[1]):
+            rows = np.zeros((taps_y.shape[0], coarse.shape[3]))
+            for j in range(taps_y.shape[0]):
+                for s in range(4):
+                    rows[j] += weights_y[j, s] * coarse[k, c, taps_y[j, s]]
+            for j in range(taps_y.shape[0]):
+                for i in range(taps_x.shape[0]):
+                    value = 0.0
+                    for t in range(4):
+                        value += weights_x[i, t] * rows[j, taps_x[i, t]]
+                    out[k, c, j, i] = value
 
 
 def ground_truth(
@@ -196,37 +332,84 @@ def ground_truth(
 
     Φ⁻¹ is backward RK4 advection from ``t_s`` to 0. With ``stride`` > 1 it is
     computed exactly on every ``stride``-th voxel in x and y of each z-level
-    and the displacement in between is bicubic-spline interpolated (the mean
-    shear of a channel varies along z only, so z is never subsampled).
+    (and the last one) and the displacement in between is interpolated by
+    local cubics (:func:`_cubic_taps`); where that misses the exact map by
+    more than MAP_TOLERANCE_UM at check voxels near a beamlet, the slab's
+    lattice is finer. z is never subsampled (the mean shear of a channel and the
+    stagnation flow's boundary layer vary along it). Slabs of ``slab``
+    z-levels run on :func:`bench.resources.compute_threads` threads.
     """
     nz, ny, nx = grid.shape
     x, y, z = grid.axis_um("x"), grid.axis_um("y"), grid.axis_um("z")
     out = np.empty(grid.shape, dtype=np.float32)
     moving = flow is not None and t_s != 0.0
-    ix = _lattice(nx, stride) if moving else np.arange(nx)
-    iy = _lattice(ny, stride) if moving else np.arange(ny)
-    if moving and min(len(ix), len(iy)) < 4 and stride > 1:
-        raise ParameterError(f"map_stride {stride} leaves fewer than 4 lattice points per axis; lower it")
-    for k0 in tqdm(range(0, nz, slab), desc="ground truth", unit="slab", disable=not progress, leave=False):
-        zs = z[k0 : k0 + slab]
+    xs, ys = x.astype(np.float32)[None, None, :], y.astype(np.float32)[None, :, None]
+    ix_all, iy_all = np.arange(nx), np.arange(ny)
+    # Strides from ``stride`` down to 1 (the last), each leaving ≥ 4 lattice points per axis for the cubics.
+    strides = [s for s in (stride, *MAP_STRIDES) if s <= stride and (s == 1 or min(nx, ny) > 3 * s)] if moving else []
+    lattices = [_Lattice(nx, ny, s) for s in dict.fromkeys(strides)]
+
+    def exact_shift(zs: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
+        """Φ⁻¹(X) − X (z, 3, y, x) at the voxels zs × y[iy] × x[ix]."""
         zz, yy, xx = np.meshgrid(zs, y[iy], x[ix], indexing="ij")
-        lattice = np.stack([xx, yy, zz], axis=-1)
+        points = np.stack([xx, yy, zz], axis=-1).reshape(-1, 3)
+        moved = advect(flow, points, t_s, 0.0, max_step_s=max_step_s)
+        return np.moveaxis((moved - points).reshape(len(zs), len(iy), len(ix), 3), -1, 1)
+
+    def truth(zs: np.ndarray, iy: np.ndarray, ix: np.ndarray, shift: np.ndarray, *, ends: bool = True) -> np.ndarray:
+        """E₀(X + shift) at the voxels zs × y[iy] × x[ix], shift (z, 3, y, x)."""
+        shift = shift.astype(np.float32)
+        return beamlets.intensity_xyz(xs[:, :, ix] + shift[:, 0], ys[:, iy] + shift[:, 1],
+                                      zs.astype(np.float32)[:, None, None] + shift[:, 2], ends=ends)
+
+    def coarsest(k0: int) -> _Lattice:
+        """The coarsest lattice whose truth at the slab's middle level is within tolerance (else stride 1)."""
+        middle = min(k0 + slab // 2, nz - 1)
+        level = z[middle : middle + 1]
+        for lattice in lattices[:-1]:
+            cy, cx = lattice.check_y, lattice.check_x
+            interpolated = lattice.interpolate(exact_shift(level, lattice.iy, lattice.ix))[:, :, cy][:, :, :, cx]
+            exact = exact_shift(level, cy, cx)
+            near = truth(level, cy, cx, exact, ends=False) > 0.01
+            if not near.any() or np.abs(interpolated - exact).max(axis=1)[near].max() <= MAP_TOLERANCE_UM:
+                return lattice
+        return lattices[-1]
+
+    def fill(k0: int) -> None:
+        zs = z[k0 : k0 + slab]
         if not moving:
-            out[k0 : k0 + slab] = beamlets.intensity(lattice)
-            continue
-        origin = advect(flow, lattice.reshape(-1, 3), t_s, 0.0, max_step_s=max_step_s).reshape(lattice.shape)
-        if len(ix) == nx and len(iy) == ny:
-            out[k0 : k0 + slab] = beamlets.intensity(origin)
-            continue
-        shift = origin - lattice
-        zz, yy, xx = np.meshgrid(zs, y, x, indexing="ij")
-        full = np.stack([xx, yy, zz], axis=-1)
-        for level in range(len(zs)):
-            for c in range(3):
-                spline = RectBivariateSpline(y[iy], x[ix], shift[level, :, :, c], kx=3, ky=3)
-                full[level, :, :, c] += spline(y, x)
-        out[k0 : k0 + slab] = beamlets.intensity(full)
+            out[k0 : k0 + slab] = beamlets.intensity_xyz(xs, ys, zs.astype(np.float32)[:, None, None])
+            return
+        lattice = coarsest(k0)
+        out[k0 : k0 + slab] = truth(zs, iy_all, ix_all, lattice.interpolate(exact_shift(zs, lattice.iy, lattice.ix)))
+
+    starts, threads = range(0, nz, slab), compute_threads()
+    with ThreadPoolExecutor(threads) as pool:
+        done = pool.map(fill, starts) if threads > 1 else map(fill, starts)
+        for _ in tqdm(done, total=len(starts), desc="ground truth", unit="slab", disable=not progress, leave=False):
+            pass
     return out
+
+
+class _Lattice:
+    """Every ``stride``-th voxel in x and y (and the last), its interpolation to all voxels, check voxels."""
+
+    def __init__(self, nx: int, ny: int, stride: int) -> None:
+        self.stride = stride
+        self.ix, self.iy = _lattice(nx, stride), _lattice(ny, stride)
+        if stride > 1:
+            self.taps_x, self.taps_y = _cubic_taps(nx, self.ix), _cubic_taps(ny, self.iy)
+        # The middles of every other cell, where the interpolation is furthest from its data.
+        self.check_x = ((self.ix[:-1] + self.ix[1:]) // 2)[::2]
+        self.check_y = ((self.iy[:-1] + self.iy[1:]) // 2)[::2]
+
+    def interpolate(self, shift: np.ndarray) -> np.ndarray:
+        """The lattice's values (z, 3, y, x) on every voxel (z, 3, ny, nx)."""
+        if self.stride == 1:
+            return shift
+        out = np.empty(shift.shape[:2] + (len(self.taps_y[0]), len(self.taps_x[0])))
+        _upsample(np.ascontiguousarray(shift), *self.taps_y, *self.taps_x, out)
+        return out
 
 
 def convergence_table(histories: list[list[tuple[int, float]]]) -> pd.DataFrame:
@@ -266,8 +449,8 @@ class SyntheticCase:
     """One synthetic dataset: sampling and beamlets (``params``), the flow and the instants.
 
     ``times_s`` are the instants (the first is t = 0, the beamlets' tagging
-    time); ``max_step_s`` bounds the RK4 step; ``flow_info`` is recorded in
-    ``meta.json`` (scales, units).
+    time, then strictly increasing); ``max_step_s`` bounds the RK4 step;
+    ``flow_info`` is recorded in ``meta.json`` (scales, units).
     """
 
     params: SynthesisParams
@@ -277,13 +460,52 @@ class SyntheticCase:
     flow_info: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not self.times_s or self.times_s[0] != 0.0 or any(t < 0 for t in self.times_s):
-            raise ParameterError(f"instants {self.times_s} must start at t = 0 s and be ≥ 0")
-        if self.flow is None and any(t != 0.0 for t in self.times_s):
+        times = self.times_s
+        if not times or times[0] != 0.0 or any(b <= a for a, b in zip(times, times[1:])):
+            raise ParameterError(f"instants {times} must start at t = 0 s and increase strictly; "
+                                 f"sort them and drop repeats")
+        if self.flow is None and len(times) > 1:
             raise ParameterError("instants after t = 0 need a flow")
 
     def transport(self, t_s: float) -> Callable[[np.ndarray], np.ndarray] | None:
-        """The forward flow map from t = 0 to ``t_s`` (None at t = 0)."""
+        """The forward flow map from t = 0 to ``t_s`` (None at t = 0), on :func:`compute_threads` threads."""
         if t_s == 0.0:
             return None
-        return lambda points: advect(self.flow, points, 0.0, t_s, max_step_s=self.max_step_s)
+        return lambda points: advect(self.flow, points, 0.0, t_s, max_step_s=self.max_step_s,
+                                     threads=compute_threads())
+
+    def leaving_beamlets(self, t_s: float) -> list[str]:
+        """One line per beamlet whose core leaves the volume at ``t_s``.
+
+        The core is the axis and the points half a FWHM beside it (101 points
+        along the axis): it must stay inside the volume laterally, and its
+        axis within half a FWHM of the z faces (a beamlet end sitting on a
+        face is not resolved in depth anyway).
+        """
+        if t_s == 0.0:
+            return []
+        (x0, x1), (y0, y1), (z0, z1) = self.params.eval_grid().bounds_um
+        lines = []
+        beamlets = self.params.beamlet_array().beamlets
+        along = np.linspace(0.0, 1.0, 101)[:, None]
+        for i, b in enumerate(beamlets):
+            ends = ends_um(b)
+            axis = ends[0] + along * (ends[1] - ends[0])
+            e1, e2 = normals(b)
+            half = 0.5 * b.fwhm_um
+            core = np.concatenate([axis] + [axis + sign * half * e for e in (e1, e2) for sign in (-1.0, 1.0)])
+            moved = advect(self.flow, core, 0.0, t_s, max_step_s=self.max_step_s)
+            lateral = (moved[:, 0] < x0) | (moved[:, 0] > x1) | (moved[:, 1] < y0) | (moved[:, 1] > y1)
+            depth = (moved[: len(axis), 2] < z0 - half) | (moved[: len(axis), 2] > z1 + half)
+            if lateral.any() or depth.any():
+                worst = moved[np.argmax(lateral)] if lateral.any() else moved[: len(axis)][np.argmax(depth)]
+                lines.append(f"beamlet {i} (at x = {b.x_um:g}, y = {b.y_um:g} µm at t = 0) leaves the volume at "
+                             f"t = {t_s:g} s: its core reaches {np.round(worst, 1).tolist()} µm")
+        return lines
+
+
+def warn_leaving_beamlets(case: SyntheticCase, instant: int, name: str) -> None:
+    """Warn once per beamlet that leaves the volume at instant ``instant`` of ``case``."""
+    for line in case.leaving_beamlets(case.times_s[instant]):
+        warnings.warn(f"{name} t{instant}: {line}; shorten the instants or move the beamlets "
+                      f"(beamlet_centre_x_um, _y_um)", stacklevel=2)

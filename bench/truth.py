@@ -54,14 +54,13 @@ class Truth:
         """Point-like features at t₀, (N, 3) µm: the crossings and the beamlet ends lying inside the box by
         more than two FWHMs (an end within that of a face, or a beamlet through the volume, has none)."""
         points = [] if self.crossings_um is None else [np.asarray(self.crossings_um, dtype=float).reshape(-1, 3)]
-        if self.z_range_um is not None and self.beamlets:
-            (_, _), (_, _), (z_lo, z_hi) = grid.bounds_um
-            margin = 2 * self.fwhm_um
-            ends = [z for z in self.z_range_um if z_lo + margin < z < z_hi - margin]
-            centre = [getattr(b, "centre_um", None) for b in self.beamlets]
-            for b, at in zip(self.beamlets, centre):
-                for z in ends:
-                    x, y = at(z) if callable(at) else (b.x_um, b.y_um)
+        (_, _), (_, _), (z_lo, z_hi) = grid.bounds_um
+        margin = 2 * self.fwhm_um
+        for b in self.beamlets:
+            extent = b.z_range_um if b.z_range_um is not None else self.z_range_um
+            for z in extent if extent is not None else ():
+                if z_lo + margin < z < z_hi - margin:
+                    x, y = b.centre_um(z)
                     points.append(np.array([[float(x), float(y), float(z)]]))
         return np.concatenate(points) if points else np.zeros((0, 3))
 

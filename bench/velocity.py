@@ -247,20 +247,31 @@ def _without_jumps(coarse: np.ndarray, half: int, jump: float) -> np.ndarray:
     return np.where(jumped[:, None], median, coarse)
 
 
-def _spacing_um(beamlets: Sequence[Beamlet]) -> np.ndarray:
-    """Lateral distance from each beamlet to its nearest neighbour, µm (inf for a lone beamlet)."""
-    xy = np.array([(b.x_um, b.y_um) for b in beamlets], dtype=np.float64)
-    distance = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
-    np.fill_diagonal(distance, np.inf)
-    return distance.min(axis=1)
+def _axes_um(beamlets: Sequence[Beamlet], z_um: np.ndarray) -> np.ndarray:
+    """(beamlets, slices, 2): the (x, y) of each beamlet's axis in every slice (tilted beamlets move)."""
+    return np.stack([np.stack(np.broadcast_arrays(*b.centre_um(z_um)), axis=-1) for b in beamlets])
 
 
-def _has_beamlet(truth_t0: np.ndarray, grid: EvalGrid, beamlet: Beamlet) -> np.ndarray:
-    """Per z-slice: truth within half a FWHM of the beamlet centre above ``PRESENCE_LEVEL`` of its maximum."""
+def _spacing_um(axes_um: np.ndarray) -> np.ndarray:
+    """Lateral distance from each beamlet to its nearest neighbour, µm, the median over the slices (a
+    crossing, where two axes meet in a few slices, does not shrink every window; inf for a lone beamlet)."""
+    offsets = axes_um[:, None] - axes_um[None, :]
+    distance = np.hypot(offsets[..., 0], offsets[..., 1])  # (b, b, slices)
+    distance[np.arange(len(axes_um)), np.arange(len(axes_um))] = np.inf
+    return np.median(distance.min(axis=1), axis=1)
+
+
+def _has_beamlet(truth_t0: np.ndarray, grid: EvalGrid, axis_um: np.ndarray, fwhm_um: float) -> np.ndarray:
+    """Per z-slice: truth within half a FWHM of the beamlet's axis (``axis_um`` (slices, 2)) above
+    ``PRESENCE_LEVEL`` of its maximum."""
     x, y = grid.axis_um("x"), grid.axis_um("y")
-    near = np.hypot(x[None, :] - beamlet.x_um, y[:, None] - beamlet.y_um) <= max(
-        beamlet.fwhm_um / 2, 0.5 * float(np.hypot(*grid.spacing_um[:2])))
-    return truth_t0[:, near].max(axis=1) > PRESENCE_LEVEL * float(truth_t0.max())
+    radius = max(fwhm_um / 2, 0.5 * float(np.hypot(*grid.spacing_um[:2])))
+    level = PRESENCE_LEVEL * float(truth_t0.max())
+    present = np.zeros(len(axis_um), dtype=bool)
+    for k, (cx, cy) in enumerate(axis_um):
+        near = np.hypot(x[None, :] - cx, y[:, None] - cy) <= radius
+        present[k] = bool(near.any()) and truth_t0[k][near].max() > level
+    return present
 
 
 def beamlet_displacements(
@@ -272,13 +283,16 @@ def beamlet_displacements(
     settings: CorrelationSettings = CorrelationSettings(),
     true_displacement_um: Callable[[np.ndarray], np.ndarray] | None = None,
     truth_t0: np.ndarray | None = None,
+    truth_t1: np.ndarray | None = None,
 ) -> pd.DataFrame:
     """Per beamlet and z-slice: measured displacement (µm), velocity (µm/s), SNR and flags.
 
     ``true_displacement_um(points (N, 3) µm) -> (N, 3) µm`` gives the advected
     beamlet centre line; its columns ``true_*`` are added when it is given.
     ``truth_t0``, the ground truth at t₀ on ``grid``, sets ``has_beamlet``:
-    whether the beamlet crosses the slice (True everywhere without it).
+    whether the beamlet crosses the slice (True everywhere without it); with
+    ``truth_t1`` and the true displacement, the moved beamlet must cross it at
+    t₁ too (a flow with w ≠ 0 carries beamlets out of the top slices).
     ``coarse_dx_um``/``coarse_dy_um`` are the slice-wide first-pass estimate.
     """
     for name, volume in (("volume_t0", volume_t0), ("volume_t1", volume_t1), ("truth_t0", truth_t0)):
@@ -292,14 +306,16 @@ def beamlet_displacements(
     x_axis, y_axis, z_axis = grid.axis_um("x"), grid.axis_um("y"), grid.axis_um("z")
     source = np.ascontiguousarray(volume_t0, dtype=np.float32)
     target = np.ascontiguousarray(volume_t1, dtype=np.float32)
-    spacing = _spacing_um(beamlets)
+    axes = _axes_um(beamlets, z_axis)
+    spacing = _spacing_um(axes)
     fwhm = np.array([b.fwhm_um for b in beamlets])
     window_um = np.minimum(settings.window_um, spacing - fwhm)
     radius_um = np.minimum(settings.search_radius_fwhm * fwhm, (spacing - fwhm) / 2)
     neighbourhood = np.zeros(grid.shape[1:], dtype=bool)
-    for beamlet, width in zip(beamlets, window_um):
-        neighbourhood |= ((np.abs(x_axis - beamlet.x_um)[None, :] <= width / 2)
-                          & (np.abs(y_axis - beamlet.y_um)[:, None] <= width / 2))
+    for axis_um, width in zip(axes, window_um):
+        (x_lo, y_lo), (x_hi, y_hi) = axis_um.min(axis=0), axis_um.max(axis=0)
+        neighbourhood |= ((x_axis >= x_lo - width / 2) & (x_axis <= x_hi + width / 2))[None, :] & \
+            ((y_axis >= y_lo - width / 2) & (y_axis <= y_hi + width / 2))[:, None]
     pitch = min(pitch_x, pitch_y)
     coarse_um = settings.coarse_pitch_fwhm * float(fwhm.mean())
     bins = (max(int(round(coarse_um / pitch_y)), 1), max(int(round(coarse_um / pitch_x)), 1))
@@ -312,15 +328,16 @@ def beamlet_displacements(
         radius = max(int(np.ceil(radius_um[b_index] / pitch)), 2)
         exclusion = (settings.peak_exclusion_fwhm * beamlet.fwhm_um / pitch_y,
                      settings.peak_exclusion_fwhm * beamlet.fwhm_um / pitch_x)
-        centre = (int(np.argmin(np.abs(y_axis - beamlet.y_um))), int(np.argmin(np.abs(x_axis - beamlet.x_um))))
-        present = (_has_beamlet(truth_t0, grid, beamlet) if truth_t0 is not None
+        present = (_has_beamlet(truth_t0, grid, axes[b_index], beamlet.fwhm_um) if truth_t0 is not None
                    else np.ones(len(z_axis), dtype=bool))
         for k, z in enumerate(z_axis):
+            x0, y0 = axes[b_index, k]
+            centre = (int(np.argmin(np.abs(y_axis - y0))), int(np.argmin(np.abs(x_axis - x0))))
             m = match_window(source[k], target[k], centre, window, radius, tuple(offsets[k]), exclusion)
             valid = (np.isfinite(m.dx_vox) and not m.on_border and m.peak >= settings.min_peak
                      and m.peak_ratio >= settings.min_peak_ratio)
             rows.append({
-                "beamlet": b_index, "x0_um": beamlet.x_um, "y0_um": beamlet.y_um, "z_um": z,
+                "beamlet": b_index, "x0_um": x0, "y0_um": y0, "z_um": z,
                 "dx_um": m.dx_vox * pitch_x, "dy_um": m.dy_vox * pitch_y,
                 "u_um_s": m.dx_vox * pitch_x / dt_s, "v_um_s": m.dy_vox * pitch_y / dt_s,
                 "coarse_dx_um": coarse[k, 1] * pitch_x, "coarse_dy_um": coarse[k, 0] * pitch_y,
@@ -333,6 +350,10 @@ def beamlet_displacements(
         truth = np.asarray(true_displacement_um(points))
         table["true_dx_um"], table["true_dy_um"] = truth[:, 0], truth[:, 1]
         table["true_u_um_s"], table["true_v_um_s"] = truth[:, 0] / dt_s, truth[:, 1] / dt_s
+        if truth_t1 is not None:  # the moved beamlet must also cross the slice at t₁ (w ≠ 0 empties slices)
+            moved = axes + truth[:, :2].reshape(axes.shape)
+            table["has_beamlet"] &= np.concatenate([
+                _has_beamlet(truth_t1, grid, moved[b], beamlets[b].fwhm_um) for b in range(len(beamlets))])
     return table
 
 

@@ -1,4 +1,5 @@
-"""Six beamlets displaced by plane Poiseuille flow (thesis §3.2.2, Eq. 3.4)."""
+"""Beamlets displaced by plane Poiseuille flow (thesis §3.2.2, Eq. 3.4): along z (``poiseuille``) and tilted,
+with both ends inside the volume (``tilted``)."""
 
 from __future__ import annotations
 
@@ -37,3 +38,17 @@ class Poiseuille(Dataset):
 
     def build(self, params: PoiseuilleParams, out_dir: Path, *, progress: bool = True) -> None:
         write_synthetic(self.name, self.description, self.case(params), out_dir, progress=progress)
+
+
+@dataclass(frozen=True)
+class TiltedParams(PoiseuilleParams):
+    """Poiseuille flow with beamlets inclined to the optical axis and ending inside the volume (issue 11)."""
+
+    beamlet_tilt_deg: float = 10.0  # within the views' ±11.5°: the central view sees each as a 174 µm streak
+    beamlet_length_um: float = 1000.0  # along the axis: ends at z = ±492 µm, 400 µm inside the z faces
+
+
+class Tilted(Poiseuille):
+    name = "tilted"
+    description = "6 beamlets tilted 10° in x, 1000 µm long, in laminar channel flow, t = 0 and 0.1 s"
+    Params = TiltedParams

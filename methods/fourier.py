@@ -40,8 +40,10 @@ class Fourier(NeuralMethod):
     name = "fourier"
     description = "FluidNeRF neural field, Fourier positional encoding, 12 × 400 MLP (Kelly & Thurow)"
     Params = FourierParams
+    # quick: 512 rays × 24 samples (37 % of 1024 × 32) keeps the quick Poiseuille figures (mask NRMSE 0.131
+    # against 0.129, velocity error 71 % against 69 % of u_max: it never separates the instants either way).
     profiles = {
-        "quick": {"iterations": 400, "rays": 1024, "samples": 32, "depth": 4, "width": 128, "learning_rate": 2e-3,
+        "quick": {"iterations": 400, "rays": 512, "samples": 24, "depth": 4, "width": 128, "learning_rate": 2e-3,
                   "eval_every": 100},
         "paper": {},
     }

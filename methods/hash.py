@@ -50,8 +50,10 @@ class Hash(NeuralMethod):
     name = "hash"
     description = "FluidNeRF neural field, multiresolution hash encoding (Müller et al. 2022; thesis Table 4.3)"
     Params = HashParams
+    # quick: 512 rays × 32 samples (a third of 1024 × 48) keeps the quick Poiseuille figures (mask NRMSE 0.124
+    # against 0.121, velocity error 15 % against 13 % of u_max) at about 20 s on 2 cores instead of 50-190 s.
     profiles = {
-        "quick": {"iterations": 600, "rays": 1024, "samples": 48, "log2_table_size": 17, "eval_every": 100},
+        "quick": {"iterations": 600, "rays": 512, "samples": 32, "log2_table_size": 17, "eval_every": 100},
         "paper": {},
     }
 

@@ -5,9 +5,12 @@ All views at once (Richardson 1972; Lucy 1974; Shepp & Vardi 1982)::
     x ← x · (Aᵀ(b / A x) / Aᵀ·1)^λ
 
 λ = 1 is the classical multiplicative update (monotone in the Poisson
-likelihood); the projector may include a Gaussian PSF of σ = ``psf_sigma_px``
-EI pixels in A and Aᵀ. Start: a uniform volume carrying the measured total
-intensity; voxels no view sees are 0. Pixels with A x = 0 contribute no
+likelihood); the projector may include a Gaussian PSF in A and Aᵀ:
+``psf = "fixed"`` uses σ = ``psf_sigma_px`` EI pixels, ``"focus"`` the
+dataset's PSF model at focus (``problem.meta["psf"]``, :mod:`bench.optics`)
+for every slice, ``"model"`` its depth-dependent σ per view and slice.
+Start: a uniform volume carrying the measured total intensity; voxels no
+view sees are 0. Pixels with A x = 0 contribute no
 ratio (every voxel behind them is already 0).
 
 References
@@ -26,7 +29,11 @@ from numba import njit, prange
 
 from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
 from bench.errors import ParameterError
+from bench.optics import psf_sigma_px
+from bench.problem import Problem
 from bench.projector import ShiftAddProjector
+
+PSF_CHOICES = ("fixed", "focus", "model")
 
 
 @njit(parallel=True, fastmath=False, cache=True)
@@ -48,23 +55,37 @@ class RLDParams(ClassicalParams):
     eval_every: int = 5
     """Hand the volumes to the engine for scoring every this many iterations."""
     psf_sigma_px: float = 0.0
-    """Gaussian PSF of the forward model, σ in EI px (0: none)."""
+    """Gaussian PSF of the forward model with ``psf = "fixed"``, σ in EI px (0: none)."""
+    psf: str = "fixed"
+    """PSF of the forward model: "fixed" (psf_sigma_px), "focus" or "model" (the dataset's PSF model)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not (math.isfinite(self.psf_sigma_px) and self.psf_sigma_px >= 0):
             raise ParameterError(f"psf_sigma_px must be a finite number ≥ 0 px, not {self.psf_sigma_px}")
+        if self.psf not in PSF_CHOICES:
+            raise ParameterError(f"psf must be one of {', '.join(PSF_CHOICES)}, not {self.psf!r}")
 
 
 class RLD(ClassicalMethod):
     name = "rld"
-    description = "Richardson-Lucy / ML-EM over all views, optional Gaussian PSF"
+    description = "Richardson-Lucy / ML-EM over all views, optional (depth-dependent) Gaussian PSF"
     Params = RLDParams
     profiles = {"quick": {"iterations": 20}, "paper": {}}
 
     @property
     def psf_sigma_px(self) -> float:
         return self.params.psf_sigma_px
+
+    def projector(self, problem: Problem) -> ShiftAddProjector:
+        """The projector, with the dataset's PSF model (``psf = "focus"`` or ``"model"``) in A."""
+        fixed = super().projector(problem)
+        if self.params.psf == "fixed":
+            return fixed
+        sigma = psf_sigma_px(problem.meta.get("psf"), problem.geometry, fixed.grid.axis_um("z"),
+                             focus_only=self.params.psf == "focus")
+        return ShiftAddProjector(problem.geometry, fixed.shape[0], bounds_um=problem.eval_grid.bounds_um,
+                                 psf_sigma_px=sigma)
 
     def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
         sensitivity = projector.ones_adjoint

@@ -4,7 +4,9 @@ The FIMic sees the volume within about ±11.5°, so features smear along z.
 For beamlets whose ends lie inside the volume (more than one FWHM from its
 z faces), the profile along z through each beamlet's centre line (advected by
 the true flow at t₁) gives the half-maximum length of the reconstruction and
-of the truth; their difference is the elongation, µm. The peak variation is
+of the truth; their difference is the elongation, µm (its magnitude, the
+axial length error, is the headline figure: a reconstruction may also come
+out shorter than the truth). The peak variation is
 the coefficient of variation of the reconstructed profile over the central
 80 % of the truth's half-maximum extent (0 for a uniform beamlet). Undefined
 (NaN) for beamlets running through the whole volume.
@@ -54,7 +56,9 @@ class Elongation(NormalisedMetric):
     name = "elongation"
     description = "axial half-maximum length of finite beamlets against the truth's (µm); peak variation along them"
     outputs = (
-        Column("elongation_um", "axial elongation", "µm", "lower", headline=True, nan_ok=True, digits=".0f"),
+        Column("axial_length_error_um", "axial length error", "µm", "lower", headline=True, nan_ok=True,
+               digits=".0f"),
+        Column("elongation_um", "axial elongation (signed)", "µm", "none", nan_ok=True, digits=".0f"),
         Column("axial_length_um", "axial half-max length", "µm", "none", nan_ok=True, digits=".0f"),
         Column("axial_length_truth_um", "axial half-max length of the truth", "µm", "none", nan_ok=True,
                digits=".0f"),
@@ -88,6 +92,7 @@ class Elongation(NormalisedMetric):
             return nan
         length, true_length = float(np.nanmean(lengths)), float(np.nanmean(true_lengths))
         return {
+            "axial_length_error_um": abs(length - true_length),
             "elongation_um": length - true_length,
             "axial_length_um": length,
             "axial_length_truth_um": true_length,

@@ -59,4 +59,5 @@ class Velocity(Metric):
 
         return beamlet_displacements(stack[i], stack[i + 1], problem.eval_grid, truth.beamlets,
                                      float(times[i + 1] - times[i]), self.params, true_step,
-                                     truth_t0=None if truth.volumes is None else truth.volumes[i])
+                                     truth_t0=None if truth.volumes is None else truth.volumes[i],
+                                     truth_t1=None if truth.volumes is None else truth.volumes[i + 1])

@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shlex
 import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import scipy.io
 import tifffile
@@ -16,12 +24,14 @@ from bench import dataset_store
 from bench.beamlets import BeamletArray
 from bench.cli import main
 from bench.errors import DatasetError
+from bench.files import file_hash
 from bench.geometry import FIMicGeometry
 from bench.params import params_dict
 from bench.problem import EvalGrid
 from bench.registry import default_registry
 from bench.synthesis import ground_truth
 
+ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["--set", "grid=32", "--set", "max_points=20000", "--quiet"]
 SMALL_OVERRIDES = {"grid": "32", "max_points": "20000"}
 
@@ -46,11 +56,12 @@ def test_build_writes_a_complete_entry(built):
     names = {p.name for p in built.iterdir()}
     for i in (0, 1):
         assert {f"sensor_t{i}.tif", f"views_t{i}.tif", f"gt_t{i}.mat"} <= names
-    assert {"convergence.csv", "convergence.png", "calibration.csv", "meta.json"} <= names
     meta = json.loads((built / "meta.json").read_text())
+    assert names == {*meta["files"], "meta.json"} and "calibration.csv" in names  # every listed file, no other
+    assert set(meta["checksums"]) == set(meta["files"]) and dataset_store.check_entry(built) is None
     assert built == dataset_store.dataset_path("poiseuille", root=built.parent, overrides=SMALL_OVERRIDES)
     assert meta["times_s"] == [0.0, 0.1] and meta["seed"] == 0 and meta["params"]["grid"] == 32
-    assert meta["points_per_beamlet"] == [20000, 20000] and len(meta["generation_s"]) == 2
+    assert len(meta["points_per_beamlet"]) == 2 and len(meta["generation_s"]) == 2
     assert meta["intensity_scale"] > 0 and meta["code_version"] and len(meta["beamlets"]) == 6
     assert tifffile.imread(built / "sensor_t0.tif").dtype == np.uint16
     views = tifffile.imread(built / "views_t1.tif")
@@ -83,7 +94,8 @@ def test_same_parameters_give_the_same_bytes(built, tmp_path):
     assert _build(tmp_path) == 0
     (other,) = tmp_path.iterdir()
     assert other.name == built.name
-    for name in ("sensor_t0.tif", "views_t0.tif", "sensor_t1.tif", "views_t1.tif", "convergence.csv"):
+    files = json.loads((built / "meta.json").read_text())["files"]
+    for name in (f for f in files if f.endswith((".tif", ".csv"))):
         assert (other / name).read_bytes() == (built / name).read_bytes(), name
     a, b = (scipy.io.loadmat(p / "gt_t1.mat")["volume"] for p in (built, other))
     assert a.tobytes() == b.tobytes()
@@ -174,21 +186,159 @@ def test_unwritable_out_exits_2_and_writes_nothing(tmp_path, capsys):
         locked.chmod(0o700)
 
 
-@pytest.mark.parametrize("bad", [np.zeros((19, 100, 100), np.uint16), np.zeros((19, 454, 454), np.float32)])
-def test_tiff_of_wrong_shape_or_dtype_exits_2(built, tmp_path, capsys, bad):
-    root = tmp_path / "data"
+def _copy(built: Path, root: Path) -> Path:
     entry = root / built.name
     shutil.copytree(built, entry)
-    tifffile.imwrite(entry / "views_t0.tif", bad)
-    before = _entries(root)
+    return entry
+
+
+def _overwrite_pixels(entry: Path) -> None:
+    stack = tifffile.imread(entry / "views_t0.tif")
+    stack[:, 200:260, 200:260] = 1000  # same shape, dtype and size: the header stays intact
+    tifffile.imwrite(entry / "views_t0.tif", stack)
+
+
+def _truncate(entry: Path) -> None:
+    data = (entry / "views_t1.tif").read_bytes()
+    (entry / "views_t1.tif").write_bytes(data[: len(data) // 2])
+
+
+def _edit_calibration(entry: Path) -> None:
+    table = pd.read_csv(entry / "calibration.csv")
+    table["a_x"] *= 1.5  # still a valid calibration
+    table.to_csv(entry / "calibration.csv", index=False, float_format="%.17g")
+
+
+def _edit_meta(entry: Path) -> None:
+    meta = json.loads((entry / "meta.json").read_text())
+    meta["times_s"] = [0.0, 0.2]
+    (entry / "meta.json").write_text(json.dumps(meta, indent=2))
+
+
+def _strip_hashes(entry: Path) -> None:
+    """An entry as built before content hashes were recorded."""
+    meta = json.loads((entry / "meta.json").read_text())
+    for key in ("checksums", "meta_hash", "calibration_file", "calibration_hash"):
+        meta.pop(key)
+    (entry / "meta.json").write_text(json.dumps(meta, indent=2))
+
+
+DAMAGE = {
+    "wrong shape": (lambda e: tifffile.imwrite(e / "views_t0.tif", np.zeros((19, 100, 100), np.uint16)),
+                    "views_t0.tif: found shape (19, 100, 100) uint16, expected (19, 454, 454) uint16"),
+    "wrong dtype": (lambda e: tifffile.imwrite(e / "views_t0.tif", np.zeros((19, 454, 454), np.float32)),
+                    "views_t0.tif: found shape (19, 454, 454) float32, expected (19, 454, 454) uint16"),
+    "pixels overwritten": (_overwrite_pixels, "views_t0.tif differs from its content when built"),
+    "truncated": (_truncate, "views_t1.tif"),
+    "calibration edited": (_edit_calibration, "calibration.csv"),
+    "meta edited": (_edit_meta, "meta.json was edited after the build"),
+    "built before hashes": (_strip_hashes, "has no content hashes (built before they were recorded)"),
+}
+
+
+@pytest.mark.parametrize("damage", list(DAMAGE))
+def test_a_changed_entry_is_refused_by_name_with_the_command_that_rebuilds_it(built, tmp_path, damage):
+    change, message = DAMAGE[damage]
+    entry = _copy(built, tmp_path)
+    assert dataset_store.check_entry(entry) is None
+    change(entry)
+    with pytest.raises(DatasetError, match="rebuild it with: ") as error:
+        dataset_store.load_case(entry)
+    text = str(error.value)
+    assert message in text and "\n" not in text
+    assert text.endswith(f"rebuild it with: {dataset_store.rebuild_command(entry)}")
+    assert dataset_store.rebuild_command(entry) == (f"python -m bench datasets build poiseuille --profile quick "
+                                                    f"--out {tmp_path} --set max_points=20000 --set grid=32")
+
+
+@pytest.mark.parametrize("damage", ["pixels overwritten", "truncated", "built before hashes"])
+def test_build_rebuilds_an_entry_that_fails_verification(built, tmp_path, capsys, damage):
+    entry = _copy(built, tmp_path)
+    DAMAGE[damage][0](entry)
+    text = str(dataset_store.check_entry(entry))
+    command = shlex.split(dataset_store.rebuild_command(entry))
     capsys.readouterr()
-    assert _build(root) == 2
+    assert main([*command[3:], "--quiet"]) == 0  # the command the error message gives
+    out, err = capsys.readouterr()
+    assert out.startswith(f"rebuilt {entry}") and f"rebuilding {entry}: {text}" in err
+    assert dataset_store.check_entry(entry) is None
+    assert (entry / "views_t0.tif").read_bytes() == (built / "views_t0.tif").read_bytes()
+    assert _entries(tmp_path) == [built.name]  # no temporary or old folder left
+
+
+def test_verify_reports_every_entry(built, tmp_path, capsys):
+    for name in ("good", "bad", "old"):
+        _copy(built, tmp_path / name)
+    _overwrite_pixels(tmp_path / "bad" / built.name)
+    _strip_hashes(tmp_path / "old" / built.name)
+    assert main(["datasets", "verify", "--root", str(tmp_path / "good")]) == 0
+    assert capsys.readouterr().out.startswith(f"ok            {tmp_path / 'good' / built.name}\n")
+    assert main(["datasets", "verify", "poiseuille", "--root", str(tmp_path / "bad")]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("FAILED") and "views_t0.tif differs" in out and "rebuild it with: python -m bench" in out
+    assert main(["datasets", "verify", str(tmp_path / "old" / built.name)]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("unverifiable") and "no content hashes" in out and "datasets build poiseuille" in out
+    assert main(["datasets", "verify", "nope", "--root", str(tmp_path / "good")]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "views_t0.tif" in err and "expected (19, 454, 454) uint16" in err
-    assert f"{bad.shape}" in err and str(bad.dtype) in err
-    assert _entries(root) == before  # nothing half-written added
-    with pytest.raises(DatasetError, match="views_t0.tif"):
-        dataset_store.load_problem(entry)
+    assert "no dataset entry 'nope'" in err and built.name in err and err.count("\n") == 1
+
+
+def test_a_killed_build_leaves_a_folder_the_next_build_removes(tmp_path, capsys):
+    code = ("from bench import dataset_store; dataset_store.ensure_dataset('poiseuille', root=%r, "
+            "overrides={'grid': '32', 'max_points': '20000000'}, progress=False)" % str(tmp_path))
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".*.tmp")) and time.monotonic() < deadline and child.poll() is None:
+        time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    (left,) = tmp_path.glob(".*.tmp")
+    assert f".build-{child.pid}@" in left.name
+    assert dataset_store.remove_stale_builds(tmp_path) == [left]
+    assert f"removed {left}: left by an interrupted build (its build process {child.pid} is gone)" in \
+        capsys.readouterr().err
+    assert not left.exists()
+
+
+def test_only_abandoned_temporary_folders_are_removed(tmp_path, capsys):
+    host = socket.gethostname()
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    folders = {name: tmp_path / name for name in (
+        f".a-1.build-{gone.pid}@{host}.x1.tmp",      # this host, process gone: removed
+        f".a-1.build-{os.getpid()}@{host}.x2.tmp",   # this host, process alive: kept, however old
+        ".a-1.build-7@elsewhere.x3.tmp",             # another host, written to just now: kept
+        ".a-1.build-8@elsewhere.x4.tmp",             # another host, idle for 2 h: removed
+        ".a-1.oldstyle.tmp",                         # an older version's name, idle for 2 h: removed
+    )}
+    for folder in folders.values():
+        (folder / "part").mkdir(parents=True)
+    for name in list(folders)[3:] + [list(folders)[1]]:
+        for path in (folders[name] / "part", folders[name]):
+            os.utime(path, (time.time() - 7200, time.time() - 7200))
+    removed = dataset_store.remove_stale_builds(tmp_path)
+    assert sorted(p.name for p in removed) == sorted(list(folders)[i] for i in (0, 3, 4))
+    err = capsys.readouterr().err
+    assert f"its build process {gone.pid} is gone" in err and "nothing was written in it for 2.0 h" in err
+
+
+def test_a_concurrent_build_waits_and_reuses(built, tmp_path, monkeypatch):
+    """The second of two builds of one entry waits for the first's lock and builds nothing."""
+    entry = tmp_path / built.name
+    builds = []
+    real = dataset_store.exclusive
+
+    @contextlib.contextmanager
+    def first_finishes_meanwhile(path, **kwargs):
+        shutil.copytree(built, entry)  # what the process holding the lock wrote
+        with real(path, **kwargs) as held:
+            yield held
+
+    monkeypatch.setattr(dataset_store, "exclusive", first_finishes_meanwhile)
+    monkeypatch.setattr(dataset_store, "_work_folder", lambda *a: builds.append(a))
+    path = dataset_store.ensure_dataset("poiseuille", root=tmp_path, overrides=SMALL_OVERRIDES, progress=False)
+    assert path == entry and builds == []
 
 
 @pytest.mark.parametrize("error", [KeyboardInterrupt, RuntimeError])
@@ -196,10 +346,44 @@ def test_interrupted_build_leaves_no_folder(tmp_path, monkeypatch, error):
     def fail(*args, **kwargs):
         raise error("stop")
 
-    monkeypatch.setattr(dataset_store, "plot_convergence", fail)
+    monkeypatch.setattr(dataset_store.scipy.io, "savemat", fail)  # the ground truth of instant 0
     with pytest.raises(error):
         dataset_store.ensure_dataset("poiseuille", root=tmp_path, overrides=SMALL_OVERRIDES, progress=False)
     assert _entries(tmp_path) == []
+
+
+def test_set_may_name_the_dataset_being_built(built, capsys):
+    root = built.parent
+    capsys.readouterr()
+    assert main(["datasets", "build", "poiseuille", "--out", str(root), "--set", "poiseuille.grid=32",
+                 "--set", "max_points=20000", "--quiet"]) == 0
+    assert capsys.readouterr().out.startswith(f"reused {built}")
+    assert main(["datasets", "build", "poiseuille", "--out", str(root), "--set", "turbulent.seed=3"]) == 2
+    err = capsys.readouterr().err
+    assert err == "error: --set turbulent.seed=3: this builds poiseuille; write seed=3 or poiseuille.seed=3\n"
+
+
+def test_a_calibration_file_renders_its_own_entry(built, tmp_path, capsys):
+    path = tmp_path / "shifted.csv"
+    FIMicGeometry.default().to_csv(path)
+    table = pd.read_csv(path)
+    table["a_x"] *= 1.02  # tilts 2 % steeper
+    table.to_csv(path, index=False, float_format="%.17g")
+    assert _build(tmp_path / "data", "--calibration", str(path)) == 0
+    (entry,) = (tmp_path / "data").iterdir()
+    assert entry.name != built.name and entry == dataset_store.dataset_path(
+        "poiseuille", root=tmp_path / "data", overrides=SMALL_OVERRIDES, calibration=path)
+    meta = json.loads((entry / "meta.json").read_text())
+    assert meta["calibration_hash"] == file_hash(path) and meta["calibration_file"] == str(path.resolve())
+    assert dataset_store.load_problem(entry).geometry.views == FIMicGeometry.from_csv(path).views
+    assert (entry / "views_t0.tif").read_bytes() != (built / "views_t0.tif").read_bytes()
+    assert f"--calibration {path.resolve()}" in dataset_store.rebuild_command(entry)
+    table.loc[table["view"] == 7, "b_y"] = -400.0
+    table.to_csv(path, index=False)
+    capsys.readouterr()
+    assert _build(tmp_path / "other", "--calibration", str(path)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "view 7: lens centre" in err and _entries(tmp_path / "other") == []
 
 
 def test_list_shows_plugins_and_entries(built, capsys):
@@ -227,7 +411,8 @@ def test_turbulent_builds_with_synthetic_field_and_with_a_cutout(tmp_path):
     path = dataset_store.ensure_dataset("turbulent", root=tmp_path, overrides=small, progress=False)
     meta = json.loads((path / "meta.json").read_text())
     unit = meta["flow"]["convective_time_s"]
-    assert meta["times_s"][1] == pytest.approx(0.026 * unit) and meta["flow"]["kind"] == "synthetic channel"
+    t1 = default_registry().get("datasets", "turbulent").make_params("paper", small).times_convective[1]
+    assert meta["times_s"][1] == pytest.approx(t1 * unit) and meta["flow"]["kind"] == "synthetic channel"
     problem, truth = dataset_store.load_case(path, binning=4)
     assert problem.images.shape == (2, 19, 113, 113)
     assert not np.array_equal(truth.volumes[0], truth.volumes[1])

@@ -78,7 +78,7 @@ def _box_points(n: int, seed: int = 0) -> np.ndarray:
 @pytest.mark.parametrize("flow_kind", ["channel", "poiseuille"])
 def test_backward_advection_inverts_forward(flow_kind, channel):
     flow = channel if flow_kind == "channel" else PoiseuilleFlow()
-    t1 = 0.026 * channel.convective_time_s if flow_kind == "channel" else 0.1
+    t1 = 0.013 * channel.convective_time_s if flow_kind == "channel" else 0.1
     step = 0.00325 * channel.convective_time_s if flow_kind == "channel" else 0.0125
     points = _box_points(500)
     forward = advect(flow, points, 0.0, t1, max_step_s=step)
@@ -124,32 +124,104 @@ def test_channel_flow_is_divergence_free(channel):
     assert np.median(np.abs(bad) / bad_grad) > 1e-3  # the test detects a non-solenoidal field
 
 
+def test_channel_rk4_converges_at_the_thesis_step(channel):
+    """The velocity is C¹ (C² envelopes): 4 thesis steps to t₁ agree with 32 within 0.02 µm."""
+    t1 = 0.013 * channel.convective_time_s
+    points = _box_points(2000, seed=4)
+    fine = advect(channel, points, 0.0, t1, max_step_s=t1 / 32)
+    thesis = advect(channel, points, 0.0, t1, max_step_s=0.00325 * channel.convective_time_s)
+    assert np.abs(fine - points).max() > 50.0
+    assert np.abs(thesis - fine).max() < 0.02
+
+
 def _lee_moser():
+    """y⁺ and U⁺ of the mean profile; y⁺, the rms (u', v', w')⁺ and u'v'⁺ of the stress profile."""
     if not LEE_MOSER.is_dir():
         pytest.skip(f"Lee & Moser reference data not found at {LEE_MOSER}")
     mean = np.loadtxt(LEE_MOSER / "LM_Channel_5200_mean_prof.dat", comments="%")
     stats = np.loadtxt(LEE_MOSER / "LM_Channel_Retau5200_stats.txt")
-    return mean[:, 1], mean[:, 2], stats[:, 0], np.sqrt(stats[:, [12, 16, 20]].clip(0))
+    return mean[:, 1], mean[:, 2], stats[:, 0], np.sqrt(stats[:, [12, 16, 20]].clip(0)), stats[:, 13]
+
+
+def _plane(channel: SyntheticChannelFlow, y_plus: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Velocity (n, 3) in u_τ units, wall frame (u, v, w), at random points of the plane y⁺, 200 mm × 200 mm.
+
+    The plane holds ≥ 14 of the longest wavelengths (λx⁺ = 8000, 14 mm).
+    """
+    points = np.column_stack([rng.uniform(0, 2e5, n), rng.uniform(0, 2e5, n),
+                              np.full(n, channel.wall_z_um + y_plus * channel.viscous_length_um)])
+    u = channel.velocity_um_s(points, 0.0) / channel.friction_velocity_um_s
+    return u[:, [0, 2, 1]]  # z is wall-normal
 
 
 def test_channel_statistics_follow_lee_moser(channel):
-    y_mean, u_mean, y_stats, rms = _lee_moser()
+    y_mean, u_mean, y_stats, rms, uv = _lee_moser()
     rng = np.random.default_rng(5)
-    n = 20_000
-    scale, u_tau = channel.viscous_length_um, channel.friction_velocity_um_s
     for y_plus in np.geomspace(1.0, 1000.0, 10):
-        # Plane averages over 200 mm × 200 mm: ≥ 25 of the longest wavelengths (λx⁺ = 4000).
-        points = np.column_stack([rng.uniform(0, 2e5, n), rng.uniform(0, 2e5, n),
-                                  np.full(n, -900.0 + y_plus * scale)])
-        u = channel.velocity_um_s(points, 0.0) / u_tau
-        mean = u[:, 0].mean()
-        fluct_rms = np.sqrt(((u - u.mean(axis=0)) ** 2).mean(axis=0))
-        measured = {"u": fluct_rms[0], "v": fluct_rms[2], "w": fluct_rms[1]}  # z is wall-normal
-        reference = dict(zip("uvw", (np.interp(y_plus, y_stats, rms[:, i]) for i in range(3))))
-        # Mean within 1.5 % (Reichardt fit) and rms within 5 % (fits + sampling) for 1 ≤ y⁺ ≤ 1000.
-        assert mean == pytest.approx(np.interp(y_plus, y_mean, u_mean), rel=0.015), y_plus
-        for c in "uvw":
-            assert measured[c] == pytest.approx(reference[c], rel=0.05), (c, y_plus)
+        u = _plane(channel, y_plus, 20_000, rng)
+        fluct = u - u.mean(axis=0)
+        # Mean within 1.5 % (Reichardt fit), rms within 3 % (fits + sampling) for 1 ≤ y⁺ ≤ 1000.
+        assert u[:, 0].mean() == pytest.approx(np.interp(y_plus, y_mean, u_mean), rel=0.015), y_plus
+        for i, c in enumerate("uvw"):
+            assert np.sqrt(np.mean(fluct[:, i] ** 2)) == pytest.approx(np.interp(y_plus, y_stats, rms[:, i]),
+                                                                       rel=0.03), (c, y_plus)
+        if y_plus >= 5:  # the shear stress: within 10 % where it matters (−u'v'⁺ ≥ 0.14)
+            measured = np.mean(fluct[:, 0] * fluct[:, 1])
+            assert measured == pytest.approx(np.interp(y_plus, y_stats, uv), rel=0.10), y_plus
+
+
+def test_channel_shear_stress_peak_matches_lee_moser(channel):
+    """The peak of −u'v'⁺ over 20 ≤ y⁺ ≤ 400 is Lee & Moser's 0.956 within 15 %."""
+    _, _, y_stats, _, uv = _lee_moser()
+    rng = np.random.default_rng(7)
+    heights = np.geomspace(20.0, 400.0, 12)
+    stress = []
+    for y_plus in heights:
+        fluct = _plane(channel, y_plus, 20_000, rng)
+        fluct -= fluct.mean(axis=0)
+        stress.append(-np.mean(fluct[:, 0] * fluct[:, 1]))
+    assert -uv.min() == pytest.approx(0.956, abs=0.001)
+    assert max(stress) == pytest.approx(0.956, rel=0.15)
+
+
+def test_channel_rms_in_the_measurement_window_averaged_over_16_seeds():
+    """Inside the 1.5 mm window (x, y ∈ [−768, 768] µm) the rms about the mean profile, averaged over
+    16 flow seeds, is within 10 % of Lee & Moser (measured: 4 %; one window holds only part of the
+    largest structures, so a single seed is off by up to 25 % at y⁺ ≥ 500)."""
+    _, _, y_stats, rms, _ = _lee_moser()
+    axis = np.linspace(-768.0, 768.0, 40)
+    x, y = (a.ravel() for a in np.meshgrid(axis, axis))
+    heights = np.array([2.0, 10.0, 50.0, 200.0, 1000.0])
+    mean_square = np.zeros((len(heights), 3))
+    for seed in range(16):
+        channel = SyntheticChannelFlow(seed=seed)
+        for i, y_plus in enumerate(heights):
+            points = np.column_stack([x, y, np.full(x.size, -900.0 + y_plus * channel.viscous_length_um)])
+            u = channel.velocity_um_s(points, 0.0)[:, [0, 2, 1]] / channel.friction_velocity_um_s
+            u[:, 0] -= mean_velocity_plus(np.array(y_plus))
+            mean_square[i] += np.mean(u**2, axis=0) / 16
+    reference = np.array([[np.interp(h, y_stats, rms[:, i]) for i in range(3)] for h in heights])
+    np.testing.assert_allclose(np.sqrt(mean_square), reference, rtol=0.10)
+
+
+def _spanwise_correlation_length(channel: SyntheticChannelFlow, y_plus: float) -> float:
+    """First zero of the spanwise autocorrelation of v', wall units, over 40 streamwise lines."""
+    lags = np.arange(0.0, 3000.0, 5.0)
+    rng = np.random.default_rng(2)
+    product = np.zeros_like(lags)
+    for x0, y0 in rng.uniform(0, 1e5, (40, 2)):
+        line = np.column_stack([np.full(lags.size + 600, x0), y0 + np.arange(lags.size + 600) * 5.0,
+                                np.full(lags.size + 600, 0.0)]) * channel.viscous_length_um
+        line[:, 2] = channel.wall_z_um + y_plus * channel.viscous_length_um
+        v = channel.velocity_um_s(line, 0.0)[:, 2]
+        product += [np.mean(v[: 600] * v[k : k + 600]) for k in range(lags.size)]
+    return float(lags[np.argmax(product <= 0)])
+
+
+def test_channel_structures_grow_with_wall_distance(channel):
+    near, log_layer, outer = (_spanwise_correlation_length(channel, y) for y in (15.0, 150.0, 1000.0))
+    assert near < log_layer < outer
+    assert outer > 2.0 * near
 
 
 def test_channel_scales_follow_the_thesis_mapping(channel):

@@ -1,6 +1,7 @@
 """FIMic geometry: lens lattice, tilt angles, projection and rays, calibration CSV."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -107,6 +108,12 @@ def test_subset_validation(geometry):
         geometry.subset([10, 21])
     with pytest.raises(CalibrationError, match="empty"):
         geometry.subset([])
+    with pytest.raises(CalibrationError, match=r"names view\(s\) \[9\] more than once"):
+        geometry.subset([9, 9, 10])
+    with pytest.raises(CalibrationError, match=r"view list '9,9,10' names view\(s\) \[9\] more than once"):
+        parse_views("9,9,10")
+    with pytest.raises(CalibrationError, match="more than once"):
+        parse_views("8-10,10")
 
 
 def test_csv_round_trip_is_exact(geometry, tmp_path):
@@ -132,6 +139,9 @@ def _write_bad(tmp_path, geometry, mutate):
         (lambda df: df.assign(view=df.view.where(df.view != 2, 1)), "duplicate"),
         (lambda df: df.assign(used=False), "no view is marked used"),
         (lambda df: df.assign(px_per_um=df.px_per_um.where(df.view != 5, 0.3)), "px_per_um differs"),
+        (lambda df: df.assign(b_x=df.b_x.where(df.view != 4, 9000.0)),
+         r"view 4: lens centre \(b_x, b_y\) = \(9000.0, 629.9\) px lies outside the 2400 × 2048 px sensor"),
+        (lambda df: df.assign(b_y=df.b_y.where(df.view != 19, -40.0)), "view 19: lens centre"),
     ],
 )
 def test_malformed_csv_gives_clear_error(geometry, tmp_path, mutate, message, capsys):
@@ -141,6 +151,28 @@ def test_malformed_csv_gives_clear_error(geometry, tmp_path, mutate, message, ca
     assert main(["geometry", "--calibration", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:")
+
+
+def test_a_crop_past_the_sensor_edge_is_refused(geometry):
+    near_edge = replace(geometry.view(19), b_y=2000.0)  # the centre is on the sensor, its EI is not
+    moved = replace(geometry, views=tuple(near_edge if v.number == 19 else v for v in geometry.views))
+    with pytest.raises(CalibrationError, match="view 19: its 454-px elemental image at column .* extends past"):
+        moved.crop(np.zeros(geometry.sensor_shape, np.float32), near_edge)
+
+
+def test_an_unused_lens_may_lie_off_the_sensor(geometry, tmp_path):
+    path = _write_bad(tmp_path, geometry, lambda df: df.assign(b_x=df.b_x.where(df.view != 20, -5000.0)))
+    assert FIMicGeometry.from_csv(path).view(20).b_x == -5000.0
+
+
+def test_cli_write_to_an_unwritable_path_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert main(["geometry", "--write", str(blocker / "calibration.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a file is in the way; choose another path with --write FILE" in err
+    assert main(["geometry", "--write", str(tmp_path)]) == 2
+    assert f"calibration file {tmp_path} is a folder" in capsys.readouterr().err
 
 
 def test_cli_prints_view_table(capsys):

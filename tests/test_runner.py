@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import errno
+import inspect
 import json
 import math
+import os
 import shutil
+import subprocess
 import sys
 import textwrap
 import time
@@ -16,16 +20,19 @@ import pandas as pd
 import pytest
 from skimage.metrics import structural_similarity
 
-from bench import cli
+from bench import cli, files
 from bench import registry as plugin_registry
 from bench.errors import BenchError
+from bench.files import file_hash
 from bench.geometry import FIMicGeometry
 from bench.normalise import normalise_pair
 from bench.problem import Beamlet, EvalGrid, Problem
 from bench.truth import Truth
 from bench import resources
 from bench.resources import ResourceMeter
-from bench.results import ARTIFACT_SIZE, SCHEMA_VERSION, ResultStore, atomic_write, downsample, read_results
+from bench.report import list_runs
+from bench.results import (ARTIFACT_SIZE, SCHEMA_VERSION, ResultStore, atomic_write, downsample, has_jobs,
+                           read_results)
 from bench.runner import make_plan, run
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -157,6 +164,31 @@ class Converging(Method):
         return _result(volumes, iterations=3)
 
 
+@dataclass(frozen=True)
+class SlowParams:
+    delay_s: float = 0.4
+
+
+class Slow(Method):
+    name = "slow"
+    description = "the truth after a delay, each call logged to $FIMIC_TEST_LOG (test double)"
+    Params = SlowParams
+
+    def reconstruct(self, problem, *, progress=None, monitor=None):
+        import os
+        import time
+
+        time.sleep(self.params.delay_s)
+        with open(os.environ["FIMIC_TEST_LOG"], "a") as log:
+            log.write(f"{self.name} {problem.dataset} {os.getpid()}\\n")
+        return _result(problem.meta["volumes"])
+
+
+class Sluggish(Slow):
+    name = "sluggish"
+    description = "a second slow method (test double)"
+
+
 class BadIterate(Method):
     name = "baditerate"
     description = "reports an iterate of the wrong shape (test double)"
@@ -215,8 +247,8 @@ class FakeStore:
         self.ensured: list[tuple[str, dict, str]] = []
         self.loaded: list[tuple[str, tuple | None, int]] = []
 
-    def ensure_dataset(self, name, *, root, overrides, profile, progress):
-        self.ensured.append((name, dict(overrides or {}), profile))
+    def ensure_dataset(self, name, *, root, overrides, profile, progress, calibration=None):
+        self.ensured.append((name, dict(overrides or {}), profile) + ((calibration,) if calibration else ()))
         path = Path(root) / name
         path.mkdir(parents=True, exist_ok=True)
         return path
@@ -251,9 +283,9 @@ def calls(registry: plugin_registry.Registry) -> list[tuple[str, str]]:
 
 
 def do_run(registry, tmp_path, store, *, methods="exact", datasets="tiny_a,tiny_b", assignments=None,
-           profile="quick", views=None, device="cpu"):
+           profile="quick", views=None, device="cpu", calibration=None):
     plan = make_plan(registry, methods=methods, datasets=datasets, profile=profile, assignments=assignments,
-                     views=views, device=device)
+                     views=views, device=device, calibration=calibration)
     outcome = run(plan, out=tmp_path / "results", data_root=tmp_path / "data", progress=False,
                   ensure_dataset=store.ensure_dataset, load_case=store.load_case)
     return plan, outcome
@@ -339,6 +371,15 @@ def test_run_and_job_keys_follow_the_inputs(plugins, tmp_path):
     assert make_plan(plugins, methods="exact", datasets="tiny_a", views=(9, 10, 11)).jobs()[0].key != keys["exact"]
     assert make_plan(plugins, methods="exact", datasets="tiny_a", profile="paper").binning == 1
     assert make_plan(plugins, methods="exact", datasets="tiny_a", assignments=["problem.binning=2"]).binning == 2
+    # What scores a job, and the code that computes it, are part of its key.
+    scored = make_plan(plugins, methods="exact", datasets="tiny_a", assignments=["ssim.normalisation=minmax"])
+    assert scored.jobs()[0].key != keys["exact"]
+    edited = tmp_path / "edited"
+    shutil.copytree(Path(inspect.getsourcefile(plugins.get("methods", "exact"))).parent.parent, edited)
+    (edited / "methods" / "fakes.py").write_text((edited / "methods" / "fakes.py").read_text() + "# edited\n")
+    registry = plugin_registry.discover([edited], use_entry_points=False)
+    again = make_plan(registry, methods="exact,noisy", datasets="tiny_a")
+    assert {j.method.name: j.key for j in again.jobs()} != keys and again.run_id != base.run_id
 
 
 def test_an_interrupted_run_resumes_where_it_stopped(plugins, tmp_path):
@@ -511,6 +552,94 @@ def test_views_and_overrides_reach_the_dataset_store(plugins, tmp_path):
     assert set(outcome.table["views"]) == {"9,10,11"} and set(outcome.table["binning"]) == {8}
 
 
+def test_a_run_reuses_every_job_an_earlier_run_computed(plugins, tmp_path):
+    store = FakeStore()
+    _, first = do_run(plugins, tmp_path, store, methods="exact")
+    n_calls = len(calls(plugins))
+    plan, second = do_run(plugins, tmp_path, store, methods="noisy,exact")
+    assert sorted(second.reused) == sorted(first.computed) and second.skipped == []
+    assert calls(plugins)[n_calls:] == [("noisy", "tiny_a"), ("noisy", "tiny_b")]  # exact is not recomputed
+    assert second.run_dir != first.run_dir and set(second.table["run_id"]) == {plan.run_id}
+    assert len(second.table) == 8 and set(second.table["status"]) == {"ok"}
+    for key in first.computed:  # the run folder holds the reused jobs' files, not a reference
+        assert (second.run_dir / "artifacts" / key / "volumes.npz").is_file()
+    assert pd.read_parquet(second.run_dir / "parts" / f"{first.computed[0]}.parquet")["run_id"].iloc[0] == \
+        plan.run_id
+    assert [p.name for p in list_runs(tmp_path / "results")] == [first.run_dir.name, second.run_dir.name]
+    assert has_jobs(second.run_dir)  # the job cache "jobs/" holds jobs but is no run (no run.json)
+
+
+def test_a_failed_job_is_cached_but_retried(plugins, tmp_path):
+    store = FakeStore()
+    do_run(plugins, tmp_path, store, methods="broken", datasets="tiny_a")
+    _, outcome = do_run(plugins, tmp_path, store, methods="broken,exact", datasets="tiny_a")
+    assert calls(plugins).count(("broken", "tiny_a")) == 2 and outcome.reused == []
+
+
+TWO_RUNS = """
+import os, sys, time
+from pathlib import Path
+
+sys.path.insert(0, {tests!r})
+from bench import registry
+from bench.runner import make_plan, run
+from test_runner import FakeStore
+
+plugins = registry.discover([Path({plugins!r})], use_entry_points=False)
+plan = make_plan(plugins, methods="slow,sluggish", datasets="tiny_a,tiny_b")
+ready = Path({out!r}) / f"ready-{{os.getpid()}}"
+ready.write_text("")
+while len(list(ready.parent.glob("ready-*"))) < 2:
+    time.sleep(0.01)
+store = FakeStore()
+outcome = run(plan, out=Path({out!r}) / "results", data_root=Path({out!r}) / "data", progress=False,
+              ensure_dataset=store.ensure_dataset, load_case=store.load_case)
+print(len(outcome.computed), len(outcome.reused), len(outcome.table), set(outcome.table["status"]))
+"""
+
+
+def test_two_runs_at_once_compute_each_job_once(plugins, tmp_path):
+    folder = Path(inspect.getsourcefile(plugins.get("methods", "slow"))).parent.parent
+    script = tmp_path / "one_run.py"
+    script.write_text(TWO_RUNS.format(tests=str(ROOT / "tests"), plugins=str(folder), out=str(tmp_path)))
+    env = {**os.environ, "FIMIC_TEST_LOG": str(tmp_path / "calls.log")}
+    runs = [subprocess.Popen([sys.executable, str(script)], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+            for _ in range(2)]
+    outputs = [r.communicate(timeout=120)[0].split() for r in runs]
+    assert [r.returncode for r in runs] == [0, 0]
+    lines = (tmp_path / "calls.log").read_text().splitlines()
+    jobs = [tuple(line.split()[:2]) for line in lines]
+    assert sorted(jobs) == sorted((m, d) for m in ("slow", "sluggish") for d in ("tiny_a", "tiny_b"))
+    assert len({line.split()[2] for line in lines}) == 2  # each process computed some: they split the work
+    computed, reused = (sorted(int(out[i]) for out in outputs) for i in (0, 1))
+    assert sum(computed) == 4 and [c + r for c, r in zip(computed, reversed(reused))] == [4, 4]
+    assert all(out[2] == "8" and out[3] == "{'ok'}" for out in outputs)
+    assert not list((tmp_path / "results" / "jobs" / "locks").glob("*"))
+
+
+def test_a_calibration_file_renders_the_datasets_and_is_recorded(plugins, tmp_path):
+    path = tmp_path / "shifted.csv"
+    FIMicGeometry.default().to_csv(path)
+    table = pd.read_csv(path)
+    table["b_x"] += 1.5
+    table.to_csv(path, index=False)
+    store = FakeStore()
+    _, default = do_run(plugins, tmp_path, store, datasets="tiny_a")
+    plan, outcome = do_run(plugins, tmp_path, store, datasets="tiny_a", calibration=path)
+    assert store.ensured[-1] == ("tiny_a", {}, "quick", path)
+    assert outcome.computed and outcome.computed != default.computed and outcome.run_dir != default.run_dir
+    assert set(outcome.table["calibration"]) == {str(path.resolve())}
+    assert set(outcome.table["calibration_hash"]) == {file_hash(path)} and set(default.table["calibration"]) == {""}
+
+
+def test_a_run_folder_is_made_by_its_first_write(tmp_path):
+    store = ResultStore.open(tmp_path / "run", inputs={"profile": "quick"})
+    assert not (tmp_path / "run").exists() and not has_jobs(tmp_path / "run")
+    store.write_job("a-job", [{"status": "ok"}])
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["inputs"] == {"profile": "quick"}
+    assert has_jobs(tmp_path / "run")
+
+
 def test_a_run_folder_of_another_schema_is_refused(plugins, tmp_path):
     plan = make_plan(plugins, methods="exact", datasets="tiny_a")
     folder = tmp_path / "results" / plan.run_id
@@ -573,12 +702,58 @@ def command_line(plugins, monkeypatch, tmp_path):
     (["--set", "ssim.normalisation=zscore"], "unknown normalisation 'zscore'"),
     (["--methods", "nosuch"], "unknown method 'nosuch'; available: baditerate, broken, cheat,"),
     (["--views", "9,x"], "cannot read view list"),
+    (["--views", "0,25"], "view subset [0, 25] is empty or names views that are not used lenses ([0, 25])"),
+    (["--views", "9,9,10"], "view list '9,9,10' names view(s) [9] more than once"),
+    (["--calibration", "no/such.csv"], "calibration file no/such.csv does not exist"),
 ])
-def test_bad_arguments_exit_2_with_one_line(command_line, capsys, args, message):
+def test_bad_arguments_exit_2_with_one_line(command_line, capsys, tmp_path, args, message):
     argv = ["--methods", "exact", *args] if "--methods" not in args else args
     assert command_line(*argv) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "results").exists()  # no run folder for a plan that is not valid
+
+
+def test_a_calibration_with_a_lens_off_the_sensor_is_refused(command_line, capsys, tmp_path):
+    path = tmp_path / "far.csv"
+    FIMicGeometry.default().to_csv(path)
+    table = pd.read_csv(path)
+    table.loc[table["view"] == 4, "b_x"] = 9000.0
+    table.to_csv(path, index=False)
+    assert command_line("--methods", "exact", "--calibration", str(path)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"calibration file {path}: view 4: lens centre (b_x, b_y) = (9000.0, " in err
+    assert "lies outside the 2400 × 2048 px sensor" in err and not (tmp_path / "results").exists()
+    assert cli.main(["geometry", "--calibration", str(path)]) == 2
+
+
+def test_unwritable_outputs_exit_2_with_one_line(command_line, capsys, tmp_path, monkeypatch):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert cli.main(["run", "--methods", "exact", "--datasets", "tiny_a", "--quiet",
+                     "--out", str(blocker / "results")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: results folder {blocker / 'results'} cannot be created: a file is in the way; " \
+                  "choose another with --out DIR\n"
+    assert command_line("--methods", "exact") == 0
+    capsys.readouterr()
+    assert cli.main(["report", "latest", "--results", str(tmp_path / "results"),
+                     "--out", str(blocker / "index.html")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "report file" in err and "a file is in the way" in err and "--out FILE" in err
+    monkeypatch.setattr("bench.report.REPORTS_ROOT", blocker / "reports")
+    assert command_line("--methods", "exact", "--report") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(blocker / "reports") in err
+
+    def read_only(folder):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(files, "_probe", read_only)
+    assert cli.main(["run", "--methods", "exact", "--datasets", "tiny_a", "--quiet",
+                     "--out", str(tmp_path / "elsewhere")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is not writable (Read-only file system); choose another with --out" in err
 
 
 def test_exit_status_is_1_when_a_job_failed_else_0(command_line, capsys, tmp_path):
@@ -589,7 +764,7 @@ def test_exit_status_is_1_when_a_job_failed_else_0(command_line, capsys, tmp_pat
     out = capsys.readouterr().out
     assert "failed: broken on tiny_a: RuntimeError: diverged" in out
     assert command_line("--methods", "exact") == 0
-    assert "0 job(s) computed, 1 already stored" in capsys.readouterr().out
+    assert "0 job(s) computed, 0 reused from earlier runs, 1 already stored" in capsys.readouterr().out
 
 
 # ------------------------------------------------------------------ store and meter details

@@ -44,12 +44,13 @@ def _study(tmp_path: Path, text: str = TINY) -> Path:
 
 def _args(study: Path, tmp_path: Path, **kw) -> argparse.Namespace:
     base = dict(study=study, profile="quick", executor="local", workers=1, address=None, cpus_per_job=1.0,
-                device="cpu", out=tmp_path / "results", data=tmp_path / "data", quiet=True, report=False)
+                device="cpu", out=tmp_path / "results", data=tmp_path / "data", quiet=True, report=False,
+                calibration=None)
     return argparse.Namespace(**{**base, **kw})
 
 
 def _rows(tmp_path: Path) -> pd.DataFrame:
-    (run,) = [p for p in (tmp_path / "results").iterdir() if p.is_dir()]
+    (run,) = [p for p in (tmp_path / "results").iterdir() if (p / "run.json").is_file()]
     table = pd.read_parquet(run / "results.parquet")
     return table.sort_values(["study_labels", "instant"]).reset_index(drop=True)
 
@@ -93,8 +94,54 @@ def test_bad_study_files(tmp_path, text, message, capsys):
     assert message.split()[0] in capsys.readouterr().err
 
 
+STUDY_MISTAKES = [
+    ("sart.iterations", "srt.iterations",  # in [grid] and rows
+     "key 'srt.iterations': no plug-in named 'srt'; this study's keys start with one of beamlet_mask, "),
+    ("sart.iterations", "mart.iterations",
+     "key 'mart.iterations': method 'mart' is not in this study (methods: sart; datasets: poiseuille)"),
+    ('rows = "sart.iterations"', 'rows = "sart.iters"',
+     "rows = 'sart.iters' is not a key of [grid]; choose one of 'sart.iterations', 'sart.relaxation'"),
+    ('columns = "sart.relaxation"', 'columns = "poiseuille.seed"', "columns = 'poiseuille.seed' is not a key"),
+    ('columns = "sart.relaxation"', 'columns = "sart.iterations"', "rows and columns are both 'sart.iterations'"),
+    ("instant = 1", "instant = 5", "instant = 5, but dataset poiseuille has 2 instant(s): choose 0-1"),
+    ("instant = 1", "instant = -1", "instant = -1 must be an instant number"),
+    ('metric = "ssim"', 'metric = "ssimm"', "metric 'ssimm' is not a result column; choose one of "),
+    ('views = "9,10,11,14,15"', 'views = "9,9,10"', "view list '9,9,10' names view(s) [9] more than once"),
+    ('views = "9,10,11,14,15"', 'views = "0,25"', "names views [0, 25] that do not exist; views are 1-19"),
+    ('methods = ["sart"]', 'methods = "sart"', "'methods' must be a non-empty list of names"),
+    ('"poiseuille.grid" = 24', '"poiseuille.gird" = 24', "unknown parameter 'gird' of poiseuille"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "message"), STUDY_MISTAKES)
+def test_a_mistake_in_a_study_is_one_line_before_any_job(tmp_path, capsys, monkeypatch, old, new, message):
+    assert old in TINY
+    path = _study(tmp_path, TINY.replace(old, new))
+    monkeypatch.setattr(jobs, "execute_jobs", lambda *a, **k: pytest.fail("a job ran"))
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "r"), "--data", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: study file {path}: ") and message in err and err.count("\n") == 1
+    assert not (tmp_path / "r").exists() and not (tmp_path / "d").exists()
+
+
+def test_study_metrics_and_engine_columns_are_accepted(tmp_path):
+    registry = sweep.plugin_registry.default_registry()
+    for metric in ("mask_nrmse", "velocity_rms_pct", "wall_s"):
+        study = load_study(_study(tmp_path, TINY.replace('metric = "ssim"', f'metric = "{metric}"')))
+        assert len(sweep.plan_sweep(study, profile="quick", device="cpu", registry=registry)) == 4
+
+
+def test_an_unwritable_sweep_out_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert cli.main(["sweep", str(_study(tmp_path)), "--out", str(blocker / "r"), "--data", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "results folder" in err and "a file is in the way; choose another with --out" in err
+
+
 def test_unknown_parameter_in_study_is_a_usage_error(tmp_path, capsys):
-    path = _study(tmp_path, TINY.replace('"sart.relaxation" = [0.5, 1.0]', '"sart.relax" = [0.5]'))
+    path = _study(tmp_path, TINY.replace('"sart.relaxation" = [0.5, 1.0]', '"sart.relax" = [0.5]')
+                  .replace('columns = "sart.relaxation"', 'columns = "sart.relax"'))
     assert cli.main(["sweep", str(path), "--out", str(tmp_path / "r"), "--data", str(tmp_path / "d")]) == 2
     assert "unknown parameter 'relax'" in capsys.readouterr().err
 
@@ -113,7 +160,7 @@ def test_local_sweep_runs_resumes_and_prints_the_table(tmp_path, capsys, monkeyp
     calls = []
     monkeypatch.setattr(jobs, "store_job", lambda *args, **kwargs: calls.append(args))
     assert sweep.cli_sweep(_args(path, tmp_path))[0] == 0
-    assert calls == [] and "0 job(s) computed, 4 already stored" in capsys.readouterr().out
+    assert calls == [] and "0 job(s) computed, 0 reused from earlier runs, 4 already stored" in capsys.readouterr().out
 
 
 def test_interrupted_sweep_recomputes_nothing_stored(tmp_path, monkeypatch):
@@ -121,33 +168,40 @@ def test_interrupted_sweep_recomputes_nothing_stored(tmp_path, monkeypatch):
     real = jobs.store_job
     done = []
 
-    def flaky(store, plan, job, *args, **kwargs):
+    def flaky(cache, plan, job, *args, **kwargs):
         if len(done) == 2:
             raise KeyboardInterrupt
-        real(store, plan, job, *args, **kwargs)
+        real(cache, plan, job, *args, **kwargs)
         done.append(job.key)
 
     monkeypatch.setattr(jobs, "store_job", flaky)
     with pytest.raises(KeyboardInterrupt):
         sweep.cli_sweep(_args(path, tmp_path))
     again = []
-    monkeypatch.setattr(jobs, "store_job", lambda store, plan, job, *a, **k: again.append(job.key) or real(
-        store, plan, job, *a, **k))
+    monkeypatch.setattr(jobs, "store_job", lambda cache, plan, job, *a, **k: again.append(job.key) or real(
+        cache, plan, job, *a, **k))
     assert sweep.cli_sweep(_args(path, tmp_path))[0] == 0
     assert len(again) == 2 and not set(again) & set(done)
 
 
-def test_ray_executor_gives_the_same_rows_as_local(tmp_path):
-    pytest.importorskip("ray", reason="Ray is an optional extra: pip install '.[ray]'")
-    path = _study(tmp_path)
-    local_dir, ray_dir = tmp_path / "local", tmp_path / "ray"
-    for folder in (local_dir, ray_dir):
-        folder.mkdir()
-    assert sweep.cli_sweep(_args(path, local_dir, data=tmp_path / "data"))[0] == 0
-    assert sweep.cli_sweep(_args(path, ray_dir, data=tmp_path / "data", executor="ray", workers=2))[0] == 0
-    columns = ["method", "study_labels", "instant", "ssim", "psnr_db", "nrmse", "iterations", "job_key"]
-    local, remote = _rows(local_dir)[columns], _rows(ray_dir)[columns]
-    pd.testing.assert_frame_equal(local, remote, check_exact=False, rtol=1e-6)
+ROW_COLUMNS = ["method", "study_labels", "instant", "ssim", "psnr_db", "nrmse", "iterations", "job_key"]
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory) -> tuple[Path, pd.DataFrame]:
+    """The tiny study run locally, one job at a time: its data folder and rows."""
+    tmp_path = tmp_path_factory.mktemp("local")
+    assert sweep.cli_sweep(_args(_study(tmp_path), tmp_path))[0] == 0
+    return tmp_path / "data", _rows(tmp_path)[ROW_COLUMNS]
+
+
+@pytest.mark.parametrize("executor", ["local", "ray"])
+def test_a_pool_or_ray_gives_the_same_rows_as_one_process(local_sweep, tmp_path, executor):
+    if executor == "ray":
+        pytest.importorskip("ray", reason="Ray is an optional extra: pip install '.[ray]'")
+    data, local = local_sweep
+    assert sweep.cli_sweep(_args(_study(tmp_path), tmp_path, data=data, executor=executor, workers=2))[0] == 0
+    pd.testing.assert_frame_equal(local, _rows(tmp_path)[ROW_COLUMNS], check_exact=False, rtol=1e-6)
 
 
 def test_unreachable_ray_address_is_a_clear_error(tmp_path, capsys):

@@ -11,7 +11,7 @@ from scipy.signal import peak_widths
 from scipy.special import erf
 
 from bench.beamlets import BeamletArray, sigma_um
-from bench.flows import PoiseuilleFlow, SyntheticChannelFlow, advect
+from bench.flows import PoiseuilleFlow, StagnationFlow, SyntheticChannelFlow, advect
 from bench.geometry import FIMicGeometry
 from bench.problem import Beamlet, EvalGrid
 from bench.synthesis import (
@@ -157,17 +157,33 @@ def test_ground_truth_of_poiseuille_moves_each_depth_by_u_of_z_t():
     assert centre[4] == pytest.approx(40.0, abs=1.0)
 
 
-def test_strided_inverse_map_matches_the_exact_one():
-    """Bicubic interpolation of Φ⁻¹ between every 4th voxel (24 µm) vs exact backward RK4 per voxel."""
+def test_lattice_inverse_map_matches_the_exact_one_near_the_wall():
+    """Channel flow, t₁ = 0.013 δ/U_b: the truth from the refined lattice (map_stride 16) is the per-voxel
+    exact one within 0.5 % of the peak (the map within 0.2 µm), from the wall (finest structures and
+    strongest shear) up to y⁺ = 55."""
     channel = SyntheticChannelFlow(seed=0)
-    t1 = 0.026 * channel.convective_time_s
-    grid = EvalGrid((6, 64, 64), ((-192.0, 192.0), (-442.0, -58.0), (-895.0, 900.0)))
+    t1 = 0.013 * channel.convective_time_s
+    grid = EvalGrid((16, 96, 96), ((-288.0, 288.0), (-538.0, 38.0), (-900.0, -804.0)))  # 6 µm voxels, y⁺ 0–55
     beamlets = BeamletArray.grid()
     kwargs = dict(flow=channel, t_s=t1, max_step_s=0.00325 * channel.convective_time_s)
     exact = ground_truth(beamlets, grid, stride=1, **kwargs)
-    strided = ground_truth(beamlets, grid, stride=4, **kwargs)
+    lattice = ground_truth(beamlets, grid, stride=16, **kwargs)
     assert exact.max() > 0.9
-    assert np.abs(strided - exact).max() < 3e-3  # of the peak intensity 1
+    assert np.abs(lattice - exact).max() < 0.005  # 0.2 µm at the steepest slope of E₀ is 0.3 %
+    assert np.abs(lattice - exact).mean() < 1e-4
+
+
+@pytest.mark.parametrize("kind", ["poiseuille", "stagnation"])
+def test_lattice_inverse_map_is_exact_for_polynomial_maps(kind):
+    """Poiseuille's map is a parabola in z, the stagnation flow's is linear in x, y: local cubics are exact."""
+    flow, t1, step = ((PoiseuilleFlow(), 0.1, 0.1) if kind == "poiseuille"
+                      else (StagnationFlow(strain_rate_s=350.0), 200e-6, 50e-6))
+    grid = EvalGrid((8, 64, 64), ((-768.0, 768.0), (-768.0, 768.0), (-900.0, 900.0)))
+    beamlets = BeamletArray.grid()
+    exact = ground_truth(beamlets, grid, flow=flow, t_s=t1, max_step_s=step, stride=1)
+    coarse = ground_truth(beamlets, grid, flow=flow, t_s=t1, max_step_s=step, stride=16)
+    assert exact.max() > 0.9
+    np.testing.assert_allclose(coarse, exact, atol=2e-5)
 
 
 def test_convergence_table_and_plot(tmp_path):

@@ -1,0 +1,92 @@
+"""Importing real recordings: a lab-preset dataset stripped of its truth runs end to end; bad input is refused."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+
+from bench import dataset_store
+from bench.errors import DatasetError, ParameterError
+from bench.recording import KIND, import_recording
+from bench.registry import default_registry
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    return dataset_store.ensure_dataset("poiseuille", root=root, overrides={"grid": 16, "preset": "lab"},
+                                        progress=False)
+
+
+def _import(lab: Path, root: Path, **kwargs) -> Path:
+    frames = [lab / "sensor_t0.tif", lab / "sensor_t1.tif"]
+    options = {"dt_s": 0.1, "reference": lab / "reference_views.tif", "contrast": "bleached",
+               "dark_offset_counts": 100.0, "grid": 16, **kwargs}
+    return import_recording("labrec", frames, lab / "calibration.csv", root=root, **options)
+
+
+def test_a_recording_without_truth_loads_and_reconstructs(lab, tmp_path):
+    entry = _import(lab, tmp_path)
+    meta = json.loads((entry / "meta.json").read_text())
+    assert meta["kind"] == KIND and not any(name.startswith("gt_") for name in meta["files"])
+    assert meta["times_s"] == [0.0, 0.1] and meta["psf"]["model"] == "fimic-gaussian"
+    assert dataset_store.check_entry(entry) is None
+    recorded = dataset_store.load_problem(entry, binning=4)
+    synthetic = dataset_store.load_problem(lab, binning=4)
+    assert recorded.images.shape == synthetic.images.shape == (2, 19, 113, 113)
+    # The same preprocessing: the recording's relative dips are the dataset's tags over its µm scale.
+    scale = json.loads((lab / "meta.json").read_text())["bleached_scale_um"]
+    np.testing.assert_allclose(recorded.images * scale, synthetic.images, rtol=1e-5, atol=1e-3)
+    sart = default_registry().get("methods", "sart")
+    result = sart(sart.make_params("quick", {"iterations": 2})).reconstruct(recorded)
+    assert result.volumes.shape == (2, 16, 16, 16) and np.isfinite(result.volumes).all()
+    assert _import(lab, tmp_path) == entry  # the same inputs reuse the entry
+
+
+def test_ei_stacks_import_like_sensor_frames(lab, tmp_path):
+    stacks = [lab / "views_t0.tif", lab / "views_t1.tif"]
+    entry = import_recording("stacks", stacks, lab / "calibration.csv", root=tmp_path, times_s=[0.0, 0.1],
+                             contrast="bleached", dark_offset_counts=100.0, grid=16)
+    np.testing.assert_array_equal(tifffile.imread(entry / "views_t1.tif"), tifffile.imread(lab / "views_t1.tif"))
+    assert dataset_store.load_problem(entry, binning=4).images.max() > 0  # background fitted per view
+
+
+def _nothing_written(root: Path) -> bool:
+    return not root.exists() or not any(root.iterdir())
+
+
+@pytest.mark.parametrize("bad, error, words", [
+    ({"dt_s": None}, ParameterError, "--dt"),
+    ({"dt_s": -0.1}, ParameterError, "--dt"),
+    ({"times_s": [0.0, 0.2]}, ParameterError, "not 0.1 s apart"),
+    ({"times_s": [0.0]}, ParameterError, "one time per frame"),
+    ({"contrast": "dark"}, ParameterError, "bright or bleached"),
+    ({"background": "fit"}, ParameterError, "--reference"),
+    ({"dark_offset_counts": float("nan")}, ParameterError, "dark offset"),
+])
+def test_inconsistent_settings_are_one_clear_error_and_write_nothing(lab, tmp_path, bad, error, words):
+    root = tmp_path / "data"
+    with pytest.raises(error, match=words) as info:
+        _import(lab, root, **bad)
+    assert "\n" not in str(info.value) and _nothing_written(root)
+
+
+def test_frames_of_another_sensor_or_a_broken_calibration_are_refused(lab, tmp_path):
+    root = tmp_path / "data"
+    small = tmp_path / "small.tif"
+    tifffile.imwrite(small, np.zeros((100, 120), dtype=np.uint16))
+    with pytest.raises(DatasetError, match="2400 × 2048"):
+        import_recording("x", [small], lab / "calibration.csv", root=root)
+    floats = tmp_path / "floats.tif"
+    tifffile.imwrite(floats, np.zeros((2048, 2400), dtype=np.float32))
+    with pytest.raises(DatasetError, match="counts"):
+        import_recording("x", [floats], lab / "calibration.csv", root=root)
+    broken = tmp_path / "broken.csv"
+    broken.write_text((lab / "calibration.csv").read_text().replace("True", "maybe", 1))
+    with pytest.raises(DatasetError, match="fix the calibration"):
+        import_recording("x", [lab / "sensor_t0.tif"], broken, root=root)
+    assert _nothing_written(root)
