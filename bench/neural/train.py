@@ -37,7 +37,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +55,7 @@ from bench.neural.rays import RayTable
 from bench.neural.render import render
 from bench.neural.sampling import DepthProposal, RaySampler, occupancy_from_images
 from bench.problem import EvalGrid, Problem, Reconstruction
+from bench.results import atomic_write
 
 HOLDOUT_MAX_SIDE = 32  # held-out sub-image side per EI, px
 RENDER_CHUNK_RAYS = 4096
@@ -319,13 +319,6 @@ def fingerprint(method: str, params: Any, problem: Problem, implementation: str)
     return h.hexdigest()[:16]
 
 
-def _save_atomic(state: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def _finite(model: nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in model.parameters())
 
@@ -384,9 +377,10 @@ def train_field(
 
     def save() -> None:
         if checkpoint is not None:
-            _save_atomic({"model": field.state_dict(), "optimizer": optimizer.state_dict(),
-                          "scheduler": scheduler.state_dict(), "generator": generator.get_state(),
-                          "iteration": iteration, "train_s": train_s, "history": rows}, checkpoint)
+            state = {"model": field.state_dict(), "optimizer": optimizer.state_dict(),
+                     "scheduler": scheduler.state_dict(), "generator": generator.get_state(),
+                     "iteration": iteration, "train_s": train_s, "history": rows}
+            atomic_write(checkpoint, lambda path: torch.save(state, path))
 
     eval_s = 0.0
 
