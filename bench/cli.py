@@ -44,6 +44,10 @@ def _datasets(args: argparse.Namespace) -> int:
         return dataset_store.cli_list(root=args.root)
     if args.datasets_command == "verify":
         return dataset_store.cli_verify(args.name, root=args.root)
+    if args.datasets_command == "import":
+        from bench.recording import cli_import
+
+        return cli_import(args)
     return dataset_store.cli_build(args.name, root=args.out, assignments=args.set or [], profile=args.profile,
                                    calibration=args.calibration, progress=not args.quiet)
 
@@ -118,6 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     v = dsub.add_parser("verify", help="check every file of built entries against its recorded content hash")
     v.add_argument("name", nargs="?", help="an entry (folder name or path) or a dataset plug-in (default: all)")
     v.add_argument("--root", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    from bench.recording import add_import_parser
+
+    add_import_parser(dsub, DATA_ROOT)
     p.set_defaults(func=_datasets)
 
     p = sub.add_parser("list", help="list every method, dataset and metric plug-in with its parameters")
@@ -127,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default=None,
                    help="comma-separated method names (default: all, the baselines backprojection, zsmear and "
                         "constant included)")
-    p.add_argument("--datasets", default="poiseuille,turbulent", help="comma-separated dataset names")
+    p.add_argument("--datasets", default="poiseuille,turbulent,stagnation_jet,tilted",
+                   help="comma-separated dataset names (default: the four default cases)")
     p.add_argument("--profile", choices=("quick", "paper"), default="quick")
     p.add_argument("--set", action="append", metavar="PLUGIN.KEY=VALUE",
                    help="override a parameter, e.g. sart.iterations=20 or poiseuille.seed=3")

@@ -546,6 +546,8 @@ def load_truth(path: Path) -> Truth:
     path = Path(path)
     verify_entry(path)
     meta = _read_meta(path)
+    if meta.get("kind") == "recording":  # a real recording: no truth
+        return Truth(volumes=None)
     grid = _eval_grid(meta)
     volumes = np.stack([_read_volume(path / f"gt_t{i}.mat", grid.shape) for i in range(len(meta["times_s"]))])
     z_range = meta.get("beamlet_z_range_um")

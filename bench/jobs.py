@@ -42,6 +42,7 @@ from bench.problem import Problem, Reconstruction
 from bench.profiles import PROFILE_NORMALISATION, beamlet_profiles
 from bench.resources import ResourceMeter, git_commit, machine
 from bench.results import ResultStore, now_iso
+from bench.time_to_quality import COLUMNS as TIME_TO_QUALITY, time_to_quality
 from bench.truth import Truth
 
 if TYPE_CHECKING:
@@ -149,11 +150,12 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
         "device": device,
         "baseline": bool(getattr(job.method.cls, "baseline", False)),
         "metric_warnings": "\n".join(evaluator.warnings),
+        **({c.name: float("nan") for c in TIME_TO_QUALITY} if not ok else time_to_quality(tables["history"])),
         "git_commit": git_commit(),
         "machine": machine(device),
         "timestamp": now_iso(),
     }
-    declared = [c.to_dict() for c in evaluator.columns]
+    declared = [c.to_dict() for c in (*evaluator.columns, *TIME_TO_QUALITY)]
     return JobResult(columns, values, recon if ok else None, trace, tables, declared)
 
 
@@ -232,7 +234,7 @@ class JobSpec:
     cache_dir: str
     dataset_path: str
     job_key: str
-    since: float
+    since: float  # time.time() when the run began: a part stored later comes from a run beside it
 
 
 @functools.lru_cache(maxsize=2)

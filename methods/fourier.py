@@ -44,7 +44,7 @@ class Fourier(NeuralMethod):
     # against 0.129, velocity error 71 % against 69 % of u_max: it never separates the instants either way).
     profiles = {
         "quick": {"iterations": 400, "rays": 512, "samples": 24, "depth": 4, "width": 128, "learning_rate": 2e-3,
-                  "eval_every": 100},
+                  "eval_every": 100, "ray_sampling": "intensity", "depth_sampling": "occupancy"},
         "paper": {},
     }
 

@@ -50,10 +50,11 @@ class Hash(NeuralMethod):
     name = "hash"
     description = "FluidNeRF neural field, multiresolution hash encoding (Müller et al. 2022; thesis Table 4.3)"
     Params = HashParams
-    # quick: 512 rays × 32 samples (a third of 1024 × 48) keeps the quick Poiseuille figures (mask NRMSE 0.124
-    # against 0.121, velocity error 15 % against 13 % of u_max) at about 20 s on 2 cores instead of 50-190 s.
+    # quick: 768 rays × 24 samples (37 % of the points of 1024 × 48) keeps the quick Poiseuille figures (uniform
+    # sampling: mask NRMSE 0.114 against 0.121, velocity error 14 % against 13 % of u_max; 512 × 32: 0.124, 15 %).
     profiles = {
-        "quick": {"iterations": 600, "rays": 512, "samples": 32, "log2_table_size": 17, "eval_every": 100},
+        "quick": {"iterations": 600, "rays": 768, "samples": 24, "log2_table_size": 17, "eval_every": 100,
+                  "ray_sampling": "intensity", "depth_sampling": "occupancy"},  # docs/neural.md: sampling
         "paper": {},
     }
 
