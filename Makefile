@@ -21,7 +21,7 @@ install: $(STAMP)
 
 # Every method on both quick datasets (64³ grids, binning 4): about 4 minutes on 2 cores, datasets included.
 demo: install
-	$(BIN)/python -m bench run --profile quick --report
+	$(BIN)/python -m bench run --profile quick --datasets poiseuille,turbulent --report
 
 test: install
 	$(BIN)/python -m pytest -q
