@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 install: $(STAMP)
 
-# Every method on both quick datasets (64³ grids, binning 4): about 4 minutes on 2 cores, datasets included.
+# Every method on both quick datasets (64³ grids, binning 4): about 3 minutes on 2 cores, datasets included.
 demo: install
 	$(BIN)/python -m bench run --profile quick --datasets poiseuille,turbulent --report
 

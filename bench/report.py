@@ -57,7 +57,7 @@ from bench.geometry import FIMicGeometry, parse_views
 from bench.normalise import NORMALISATIONS, normalise_pair
 from bench.problem import EvalGrid
 from bench.profiles import PROFILE_NORMALISATION
-from bench.results import MANIFEST, ResultStore, atomic_write, read_results
+from bench.results import MANIFEST, ResultStore, atomic_write, has_jobs, read_results
 
 REPORTS_ROOT = Path(os.environ.get("FIMIC_BENCH_REPORTS", "reports"))
 SLICE_Z_UM = 0.0  # XY slice depth
@@ -248,9 +248,9 @@ def _modified(run_dir: Path) -> float:
 
 
 def list_runs(results_root: Path) -> list[Path]:
-    """Run folders (with a manifest) under ``results_root``, oldest first."""
+    """Run folders (with a manifest and at least one stored job) under ``results_root``, oldest first."""
     root = Path(results_root)
-    runs = [p for p in root.iterdir() if (p / MANIFEST).is_file()] if root.is_dir() else []
+    runs = [p for p in root.iterdir() if (p / MANIFEST).is_file() and has_jobs(p)] if root.is_dir() else []
     return sorted(runs, key=_modified)
 
 

@@ -41,7 +41,8 @@ class Fourier(NeuralMethod):
     description = "FluidNeRF neural field, Fourier positional encoding, 12 × 400 MLP (Kelly & Thurow)"
     Params = FourierParams
     # quick: 512 rays × 24 samples (37 % of 1024 × 32) keeps the quick Poiseuille figures (mask NRMSE 0.131
-    # against 0.129, velocity error 71 % against 69 % of u_max: it never separates the instants either way).
+    # against 0.129, velocity error 71 % against 69 % of u_max: it never separates the instants either way);
+    # with the sampling below 0.130 and 65 %, in 17 s instead of 33 s on 2 cores.
     profiles = {
         "quick": {"iterations": 400, "rays": 512, "samples": 24, "depth": 4, "width": 128, "learning_rate": 2e-3,
                   "eval_every": 100, "ray_sampling": "intensity", "depth_sampling": "occupancy"},

@@ -51,7 +51,8 @@ class Hash(NeuralMethod):
     description = "FluidNeRF neural field, multiresolution hash encoding (Müller et al. 2022; thesis Table 4.3)"
     Params = HashParams
     # quick: 768 rays × 24 samples (37 % of the points of 1024 × 48) keeps the quick Poiseuille figures (uniform
-    # sampling: mask NRMSE 0.114 against 0.121, velocity error 14 % against 13 % of u_max; 512 × 32: 0.124, 15 %).
+    # sampling: mask NRMSE 0.114 against 0.121, velocity error 14 % against 13 % of u_max; 512 × 32: 0.124, 15 %);
+    # with the sampling below 0.080 and 8.9 %, in 26 s instead of 45 s on 2 cores.
     profiles = {
         "quick": {"iterations": 600, "rays": 768, "samples": 24, "log2_table_size": 17, "eval_every": 100,
                   "ray_sampling": "intensity", "depth_sampling": "occupancy"},  # docs/neural.md: sampling
