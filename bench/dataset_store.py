@@ -44,7 +44,7 @@ from tqdm.auto import tqdm
 
 from bench import imaging
 from bench.errors import BenchError, DatasetError, ParameterError
-from bench.files import exclusive, file_hash, writable_dir
+from bench.files import exclusive, file_hash, read_tiff, writable_dir
 from bench.geometry import FIMicGeometry
 from bench.flows import advect
 from bench.params import make_params, params_dict, parse_assignments
@@ -480,12 +480,7 @@ def _read_meta(path: Path) -> dict[str, Any]:
 
 
 def _read_stack(file: Path, shape: tuple[int, ...]) -> np.ndarray:
-    try:
-        stack = tifffile.imread(file)
-    except FileNotFoundError:
-        raise DatasetError(f"{file} is missing; rebuild the dataset") from None
-    except (OSError, ValueError, tifffile.TiffFileError) as exc:
-        raise DatasetError(f"{file} is not a readable TIFF ({exc}); rebuild the dataset") from None
+    stack = read_tiff(file, "the view stack", "rebuild the dataset")
     if stack.shape != shape or stack.dtype != np.uint16:
         raise DatasetError(f"{file}: found shape {stack.shape} {stack.dtype}, expected {shape} uint16 "
                            f"(views × EI × EI of the calibration); rebuild the dataset")

@@ -92,3 +92,19 @@ def exclusive(path: Path, *, wait: bool = True) -> Iterator[bool]:
     finally:
         path.unlink(missing_ok=True)
         os.close(fd)
+
+
+def read_tiff(file: Path, what: str, fix: str) -> "np.ndarray":
+    """The array in TIFF ``file``; a one-line :class:`DatasetError` naming ``what`` and ``fix`` when it is
+    missing or unreadable."""
+    import numpy as np  # noqa: F401  (type of the result)
+    import tifffile
+
+    from bench.errors import DatasetError
+
+    try:
+        return tifffile.imread(file)
+    except FileNotFoundError:
+        raise DatasetError(f"{what} {file} does not exist; {fix}") from None
+    except (OSError, ValueError, tifffile.TiffFileError) as exc:
+        raise DatasetError(f"{what} {file} is not a readable TIFF ({exc}); {fix}") from None

@@ -30,7 +30,7 @@ import numpy as np
 import tifffile
 
 from bench.errors import CalibrationError, DatasetError, ParameterError
-from bench.files import file_hash, writable_dir
+from bench.files import file_hash, read_tiff, writable_dir
 from bench.geometry import FIMicGeometry
 from bench.optics import FIMicOptics
 from bench.preprocess import BACKGROUNDS
@@ -43,12 +43,7 @@ _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.]*$")
 
 def _read_frame(file: Path, geometry: FIMicGeometry, what: str) -> tuple[np.ndarray, np.ndarray]:
     """(sensor (H, W), EI stack (views, n, n)) uint16 of a full-sensor frame or a stack of the used views."""
-    try:
-        frame = tifffile.imread(file)
-    except FileNotFoundError:
-        raise DatasetError(f"{what} {file} does not exist; give the path of a 16-bit TIFF") from None
-    except (OSError, ValueError, tifffile.TiffFileError) as exc:
-        raise DatasetError(f"{what} {file} is not a readable TIFF ({exc}); give a 16-bit TIFF") from None
+    frame = read_tiff(file, what, "give the path of a 16-bit TIFF")
     if frame.dtype not in (np.uint8, np.uint16):
         raise DatasetError(f"{what} {file} holds {frame.dtype} values; give the camera's 8- or 16-bit counts")
     n = geometry.ei_size_px
