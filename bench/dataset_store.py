@@ -282,6 +282,9 @@ def ensure_dataset(name: str, *, root: Path, overrides: Mapping[str, Any] | None
                    progress: bool = True, calibration: Path | None = None) -> Path:
     """The folder of dataset ``name`` with these parameters, built first if absent or if it fails verification.
 
+    ``name`` may also be a recording imported under ``root`` (:func:`bench.recording.find_recording`): its
+    entry is verified and returned as it is.
+
     ``calibration`` is a calibration CSV to render with (None: thesis Table
     2.1). Building holds the entry's lock (a second process waits, then
     uses the result), happens in a temporary folder inside ``root`` that is
@@ -291,6 +294,13 @@ def ensure_dataset(name: str, *, root: Path, overrides: Mapping[str, Any] | None
     hashes existed) is rebuilt, and that is announced on stderr. Temporary
     folders of interrupted builds are removed (:func:`remove_stale_builds`).
     """
+    if name not in _registry().plugins["datasets"]:
+        from bench.recording import find_recording
+
+        recorded = find_recording(name, root)
+        if recorded is not None:  # an imported recording: found, verified, never built
+            verify_entry(recorded)
+            return recorded
     plugin = _registry().get("datasets", name)
     params = plugin.make_params(profile, overrides)
     geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else None

@@ -40,6 +40,7 @@ from bench.evaluation import Evaluator, Monitor, check_volumes
 from bench.params import params_dict
 from bench.problem import Problem, Reconstruction
 from bench.profiles import PROFILE_NORMALISATION, beamlet_profiles
+from bench.recovered_velocity import recovered_velocity
 from bench.resources import ResourceMeter, git_commit, machine
 from bench.results import ResultStore, now_iso
 from bench.time_to_quality import COLUMNS as TIME_TO_QUALITY, time_to_quality
@@ -136,6 +137,8 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
         values = scores.per_instant
         tables = {**scores.tables, "history": monitor.history(recon.history),
                   "profiles": _profiles(recon.volumes, problem, truth, evaluator)}
+        if truth.volumes is None:  # a recording: the velocity the reconstruction shows, for bench.agreement
+            tables["recovered_velocity"] = recovered_velocity(recon.volumes, problem)
     device = str(recon.device) if ok else job.device
     columns = {
         "status": "ok" if ok else "failed",
@@ -263,7 +266,8 @@ def execute(spec: JobSpec) -> tuple[str, bool]:
 
     plan = make_plan(plugin_registry.default_registry(), methods=spec.method, datasets=spec.dataset,
                      profile=spec.profile, assignments=list(spec.assignments), views=spec.views, device=spec.device,
-                     calibration=Path(spec.calibration) if spec.calibration else None)
+                     calibration=Path(spec.calibration) if spec.calibration else None,
+                     data_root=Path(spec.dataset_path).parent)
     job = plan.jobs()[0]
     if job.key != spec.job_key:
         raise BenchError(f"job {spec.job_key} resolves to {job.key} on this worker: the code or plug-ins differ")

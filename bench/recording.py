@@ -24,6 +24,7 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -33,12 +34,73 @@ from bench.errors import CalibrationError, DatasetError, ParameterError
 from bench.files import file_hash, read_tiff, writable_dir
 from bench.geometry import FIMicGeometry
 from bench.optics import FIMicOptics
+from bench.plugins import PROFILES, Dataset
 from bench.preprocess import BACKGROUNDS
 from bench.problem import DEFAULT_BOUNDS_UM
 from bench.render_exact import paste
 
 KIND = "recording"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.]*$")
+_KEY_DIGITS = 12  # hex digits of the inputs key in an entry's folder name
+
+
+@dataclass(frozen=True)
+class RecordingParams:
+    entry: str = ""
+    """The entry's folder name under the data root (``<name>-<inputs key>``), found by :func:`find_recording`."""
+
+
+class RecordedDataset(Dataset):
+    """An imported recording in a run (``--datasets NAME``): its entry is found under the data root, never built."""
+
+    description = "a recording imported with 'python -m bench datasets import' (no ground truth)"
+    Params = RecordingParams
+
+    def build(self, params: RecordingParams, out_dir: Path, *, progress: bool = True) -> None:
+        raise DatasetError(f"{self.name} is an imported recording, not a synthetic dataset: import it again with "
+                           f"'python -m bench datasets import {self.name} --images ... --calibration ...'")
+
+
+def _is_recording(folder: Path) -> bool:
+    try:
+        return json.loads((folder / "meta.json").read_text(encoding="utf-8")).get("kind") == KIND
+    except (OSError, ValueError):
+        return False
+
+
+def find_recording(name: str, root: Path) -> Path | None:
+    """The entry of the recording imported as ``name`` under ``root`` (``name`` may also be the entry's folder
+    name); None when there is none. Several imports under one name are a :class:`DatasetError` naming them."""
+    root = Path(root)
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) or not root.is_dir():
+        return None
+    if _is_recording(root / name):
+        return root / name
+    pattern = re.compile(rf"{re.escape(name)}-[0-9a-f]{{{_KEY_DIGITS}}}")
+    found = sorted(p for p in root.iterdir() if pattern.fullmatch(p.name) and _is_recording(p))
+    if len(found) > 1:
+        raise DatasetError(f"{len(found)} recordings are imported as {name!r} in {root} "
+                           f"({', '.join(p.name for p in found)}); name one by its folder, e.g. --datasets "
+                           f"{found[-1].name}")
+    return found[0] if found else None
+
+
+def recordings(root: Path) -> list[str]:
+    """Names of the recordings imported under ``root`` (for error messages and listings)."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted({p.name[:-_KEY_DIGITS - 1] for p in root.iterdir() if _is_recording(p)})
+
+
+def recording_plugin(name: str, root: Path) -> type[RecordedDataset] | None:
+    """A dataset plug-in class named ``name`` for the recording imported under ``root`` (None: no such import)."""
+    folder = find_recording(name, root)
+    if folder is None:
+        return None
+    entry = {"entry": folder.name}
+    return type(f"Recording_{name}", (RecordedDataset,),
+                {"name": name, "profiles": {profile: entry for profile in PROFILES}, "__module__": __name__})
 
 
 def _read_frame(file: Path, geometry: FIMicGeometry, what: str) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +144,7 @@ def _instants(n_frames: int, dt_s: float | None, times_s: Sequence[float] | None
 
 def _inputs_key(name: str, files: list[Path], settings: dict[str, Any]) -> str:
     text = json.dumps({"name": name, "files": [file_hash(f) for f in files], "settings": settings}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
+    return hashlib.sha256(text.encode()).hexdigest()[:_KEY_DIGITS]
 
 
 def import_recording(
@@ -114,6 +176,10 @@ def import_recording(
     if not _NAME.match(name):
         raise ParameterError(f"recording name {name!r}: use letters, digits, '_' and '.', starting with a letter "
                              f"or digit")
+    from bench.registry import default_registry
+
+    if name in default_registry().plugins["datasets"]:
+        raise ParameterError(f"recording name {name!r} is the name of a synthetic dataset; choose another")
     if not images:
         raise ParameterError("give at least one frame (--images t0.tif [t1.tif ...])")
     if contrast not in ("bright", "bleached"):

@@ -32,6 +32,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from bench import registry as plugin_registry
+from bench.agreement import AGREEMENT_FILE, TRUTH, agreement_text, write_agreement
 from bench.columns import Column
 from bench.errors import BenchError, ParameterError
 from bench.files import file_hash, writable_dir
@@ -39,6 +40,7 @@ from bench.geometry import FIMicGeometry, parse_views
 from bench.jobs import Pending, execute_jobs
 from bench.leaderboard import leaderboard_text
 from bench.params import make_params, params_dict, parse_assignments
+from bench.recording import recording_plugin, recordings
 from bench.results import ResultStore, job_cache
 
 PROBLEM = "problem"
@@ -206,9 +208,20 @@ def _names(text: str | None, kind: str, registry: plugin_registry.Registry) -> l
         names = list(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
     if not names:
         raise BenchError(f"no {kind} selected; available: {', '.join(registry.names(kind)) or 'none'}")
-    for name in names:
-        registry.get(kind, name)
     return names
+
+
+def _plugin(kind: str, name: str, registry: plugin_registry.Registry, data_root: Path | None) -> type:
+    """The registered plug-in ``name``; for datasets also a recording imported under ``data_root``."""
+    if kind != "datasets" or name in registry.plugins[kind] or data_root is None:
+        return registry.get(kind, name)
+    recorded = recording_plugin(name, data_root)
+    if recorded is None:
+        imported = recordings(data_root)
+        raise BenchError(f"unknown dataset {name!r}; available: {', '.join(registry.names(kind))}"
+                         + (f"; recordings imported in {data_root}: {', '.join(imported)}" if imported else
+                            f"; no recording is imported in {data_root} (python -m bench datasets import)"))
+    return recorded
 
 
 def _resolve(cls: type, profile: str, overrides: Mapping[str, Any]) -> Any:
@@ -252,10 +265,12 @@ def make_plan(
     views: tuple[int, ...] | None = None,
     device: str = "cpu",
     calibration: Path | None = None,
+    data_root: Path | None = None,
 ) -> Plan:
     """Resolve names and parameters; every metric of ``registry`` is computed.
 
-    ``methods``/``datasets`` are comma-separated names (None: all). Methods
+    ``methods``/``datasets`` are comma-separated names (None: all registered);
+    a dataset name may be a recording imported under ``data_root``. Methods
     whose ``Params`` have a ``device`` field get ``device`` unless ``--set``
     gives one. ``calibration`` is a calibration CSV (None: thesis Table
     2.1); ``views`` must be used lenses of it, each once. Raises
@@ -265,12 +280,14 @@ def make_plan(
     geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else FIMicGeometry.default()
     geometry.subset(views)
     selected = {"methods": _names(methods, "methods", registry), "datasets": _names(datasets, "datasets", registry)}
+    classes = {(kind, name): _plugin(kind, name, registry, data_root) for kind, names in selected.items()
+               for name in names}
     routed = _route(assignments, selected, registry)
 
     def choices(kind: str, names: list[str]) -> tuple[Choice, ...]:
         out = []
         for name in names:
-            cls = registry.get(kind, name)
+            cls = classes.get((kind, name)) or registry.get(kind, name)
             overrides = routed.get(name, {})
             values = dict(overrides)
             if kind == "methods" and "device" in {f.name for f in fields(cls.Params)}:
@@ -348,6 +365,8 @@ def run(
     table = store.read()
     keys = [job.key for job in all_jobs]
     table = table[table["job_key"].isin(keys)].reset_index(drop=True) if len(table) else table
+    if len(table):
+        write_agreement(store.run_dir, table)
     return RunOutcome(store.run_dir, results_path, computed, skipped, table, store.read_columns(), reused)
 
 
@@ -363,11 +382,18 @@ def cli_run(args: argparse.Namespace) -> tuple[int, Path]:
         views=parse_views(args.views),
         device=args.device,
         calibration=args.calibration,
+        data_root=args.data,
     )
     outcome = run(plan, out=args.out, data_root=args.data, progress=not args.quiet,
                   workers=getattr(args, "workers", 1))
     print(f"run {plan.run_id}: {len(outcome.computed)} job(s) computed, {len(outcome.reused)} reused from "
           f"earlier runs, {len(outcome.skipped)} already stored")
     print(leaderboard_text(outcome.table, outcome.columns))
+    agreement = pd.read_csv(outcome.run_dir / AGREEMENT_FILE) if (outcome.run_dir / AGREEMENT_FILE).exists() else None
+    if agreement is not None and len(agreement):
+        with_truth = set(agreement.loc[agreement["reference"] == TRUTH, "dataset"])
+        text = agreement_text(agreement[~agreement["dataset"].isin(with_truth)])
+        if text:
+            print(text)
     print(f"results: {outcome.results_path}")
     return (1 if outcome.failed else 0), outcome.run_dir

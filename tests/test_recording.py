@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import tifffile
 
@@ -90,3 +91,53 @@ def test_frames_of_another_sensor_or_a_broken_calibration_are_refused(lab, tmp_p
     with pytest.raises(DatasetError, match="fix the calibration"):
         import_recording("x", [lab / "sensor_t0.tif"], broken, root=root)
     assert _nothing_written(root)
+
+
+@pytest.fixture(scope="module")
+def lab32(tmp_path_factory) -> tuple[Path, Path]:
+    """A lab-preset Poiseuille entry on a 32³ grid and the folder its truth-stripped import is in."""
+    root = tmp_path_factory.mktemp("data32")
+    entry = dataset_store.ensure_dataset("poiseuille", root=root, overrides={"grid": 32, "preset": "lab"},
+                                         progress=False)
+    imports = tmp_path_factory.mktemp("imports")
+    import_recording("labrec", [entry / "sensor_t0.tif", entry / "sensor_t1.tif"], entry / "calibration.csv",
+                     root=imports, dt_s=0.1, reference=entry / "reference_views.tif", contrast="bleached",
+                     dark_offset_counts=100.0, grid=32)
+    return entry, imports
+
+
+def test_bench_run_takes_an_imported_recording_and_compares_the_methods_without_truth(lab32, tmp_path):
+    from bench.agreement import AGREEMENT_FILE, VELOCITY_FILE
+    from bench.runner import make_plan, run
+
+    synthetic, imports = lab32
+    plan = make_plan(default_registry(), methods="rld,zsmear", datasets="labrec", data_root=imports,
+                     assignments=["rld.iterations=10"])
+    outcome = run(plan, out=tmp_path / "results", data_root=imports, progress=False)
+    assert not outcome.failed and set(outcome.table["dataset"]) == {"labrec"}
+    assert "mask_nrmse" not in outcome.table and "ssim" not in outcome.table  # nothing to score against
+    agreement = pd.read_csv(outcome.run_dir / AGREEMENT_FILE)
+    assert set(zip(agreement["method"], agreement["reference"])) == {("rld", "zsmear"), ("zsmear", "rld")}
+    assert agreement["ssim"].between(-1, 1).all() and (agreement["nrmse"] > 0).all()
+    # RLD's recovered velocity follows the parabola the stripped truth had; the z-smear's cannot (one u for all z).
+    velocity = pd.read_csv(outcome.run_dir / VELOCITY_FILE)
+    truth = dataset_store.load_truth(synthetic)
+
+    def error_pct(method: str) -> float:
+        rows = velocity[(velocity["method"] == method) & velocity["valid"]]
+        points = rows[["z_um"]].assign(x=0.0, y=0.0)[["x", "y", "z_um"]].to_numpy()
+        exact = truth.displacement_um(points, 0, 1)[:, 0] / 0.1
+        return float(100 * np.sqrt(np.mean((rows["u_um_s"].to_numpy() - exact) ** 2)) / np.abs(exact).max())
+
+    assert error_pct("rld") < 12.0 < error_pct("zsmear")
+    assert agreement.loc[agreement["method"] == "zsmear", "velocity_diff_pct"].dropna().iloc[0] > 10.0
+
+
+def test_an_unknown_dataset_names_the_imported_recordings(lab32):
+    from bench.errors import BenchError
+    from bench.runner import make_plan
+
+    with pytest.raises(BenchError, match="recordings imported in .*: labrec"):
+        make_plan(default_registry(), methods="rld", datasets="labrc", data_root=lab32[1])
+    with pytest.raises(ParameterError, match="name of a synthetic dataset"):
+        import_recording("poiseuille", [lab32[0] / "sensor_t0.tif"], lab32[0] / "calibration.csv", root=lab32[1])
