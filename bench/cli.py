@@ -1,4 +1,4 @@
-"""Command line: ``python -m bench {geometry,datasets,list,run,sweep,report}``.
+"""Command line: ``python -m bench {geometry,datasets,list,run,sweep,report,reproduce}``.
 
 Usage errors (:class:`bench.errors.BenchError`), unwritable outputs included, print one line and exit 2.
 """
@@ -11,9 +11,13 @@ import sys
 from pathlib import Path
 
 from bench.errors import BenchError
+from bench.presets import COMMAND_LINE_PRESET
 
 DATA_ROOT = Path(os.environ.get("FIMIC_BENCH_DATA", "data"))
 RESULTS_ROOT = Path(os.environ.get("FIMIC_BENCH_RESULTS", "results"))
+IMAGING_HELP = ("imaging preset of every dataset that does not set its own (NAME.preset): ideal, thesis, lab "
+                "or low_light, docs/imaging.md (default lab: photobleached tags, sCMOS noise, the FIMic PSF, "
+                "0.35 px calibration error)")
 CALIBRATION_HELP = ("calibration CSV (python -m bench geometry --write FILE makes one) that renders the datasets "
                     "and is handed to the methods (default: thesis Table 2.1)")
 
@@ -49,7 +53,7 @@ def _datasets(args: argparse.Namespace) -> int:
 
         return cli_import(args)
     return dataset_store.cli_build(args.name, root=args.out, assignments=args.set or [], profile=args.profile,
-                                   calibration=args.calibration, progress=not args.quiet)
+                                   calibration=args.calibration, imaging=args.imaging, progress=not args.quiet)
 
 
 def _list(args: argparse.Namespace) -> int:
@@ -93,6 +97,12 @@ def _report(args: argparse.Namespace) -> int:
     return report.cli_report(args.run, results_root=args.results, out=args.out)
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    from bench import reproduce
+
+    return reproduce.cli_reproduce(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m bench",
@@ -116,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a dataset parameter, e.g. seed=3 (or turbulent.seed=3)")
     b.add_argument("--calibration", type=Path, help=CALIBRATION_HELP)
+    b.add_argument("--imaging", default=COMMAND_LINE_PRESET, help=IMAGING_HELP)
     b.add_argument("--quiet", action="store_true", help="no progress display")
     ls = dsub.add_parser("list", help="list available dataset plug-ins and built entries")
     ls.add_argument("--root", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
@@ -144,9 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", default=None, help="view subset, e.g. '9,10,11' or '1-6,9' (default: all 19)")
     p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
     p.add_argument("--calibration", type=Path, help=CALIBRATION_HELP)
+    p.add_argument("--imaging", default=COMMAND_LINE_PRESET, help=IMAGING_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--workers", type=int, default=1, help="parallel jobs in a local process pool (default 1)")
-    p.add_argument("--report", action="store_true", help="write the HTML report of the run at the end")
+    p.add_argument("--report", action="store_true",
+                   help="write the HTML report of the run at the end, to OUT/reports/<run-id>/index.html")
     p.set_defaults(func=_run)
 
     p = sub.add_parser("sweep", help="run a study file (studies/*.toml) as independent jobs")
@@ -158,17 +171,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpus-per-job", type=float, default=1.0, help="CPUs each Ray task declares")
     p.add_argument("--device", default="cpu", help="torch device for neural methods: cpu or cuda")
     p.add_argument("--calibration", type=Path, help=CALIBRATION_HELP)
+    p.add_argument("--imaging", default=COMMAND_LINE_PRESET, help=IMAGING_HELP)
     p.add_argument("--out", type=Path, default=RESULTS_ROOT, help=f"results folder (default {RESULTS_ROOT})")
     p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
     p.add_argument("--quiet", action="store_true", help="no progress display")
-    p.add_argument("--report", action="store_true", help="write the HTML report of the sweep at the end")
+    p.add_argument("--report", action="store_true",
+                   help="write the HTML report of the sweep at the end, to OUT/reports/<run-id>/index.html")
     p.set_defaults(func=_sweep)
 
     p = sub.add_parser("report", help="write the self-contained HTML report of a run or sweep")
     p.add_argument("run", nargs="?", default="latest", help="run id (a folder of --results) or 'latest'")
     p.add_argument("--results", type=Path, default=RESULTS_ROOT, help=f"results folder (default {RESULTS_ROOT})")
-    p.add_argument("--out", type=Path, default=None, help="HTML file to write (default reports/<run-id>/index.html)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="HTML file to write (default RESULTS/reports/<run-id>/index.html, RESULTS the folder that "
+                        "holds the run; $FIMIC_BENCH_REPORTS/<run-id>/index.html when that is set)")
     p.set_defaults(func=_report)
+
+    p = sub.add_parser("reproduce", help="run the cases of thesis Tables 4.4-4.6 and report them beside the thesis")
+    p.add_argument("target", help="what to reproduce: thesis")
+    p.add_argument("--profile", default="medium",
+                   help="medium (binning 2, 128³, about 30 min on 2 cores; default) or paper (the thesis' settings)")
+    p.add_argument("--device", default="cpu", help="torch device for the neural fields: cpu or cuda")
+    p.add_argument("--set", action="append", metavar="PLUGIN.KEY=VALUE",
+                   help="override a parameter, e.g. poiseuille.preset=thesis")
+    p.add_argument("--out", type=Path, default=RESULTS_ROOT, help=f"results folder (default {RESULTS_ROOT})")
+    p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=_reproduce)
     return parser
 
 

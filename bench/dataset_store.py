@@ -50,6 +50,7 @@ from bench.flows import advect
 from bench.params import make_params, params_dict, parse_assignments
 from bench.plugins import PROFILES
 from bench.preprocess import load_tag_images
+from bench.presets import with_preset
 from bench.problem import Beamlet, EvalGrid, Problem
 from bench.synthesis import SyntheticCase, convergence_table, ground_truth, plot_convergence, warn_leaving_beamlets
 from bench.truth import Truth
@@ -598,9 +599,10 @@ def _build_overrides(name: str, assignments: list[str]) -> dict[str, str]:
 
 
 def cli_build(name: str, *, root: Path, assignments: list[str], progress: bool, profile: str = "quick",
-              calibration: Path | None = None) -> int:
-    """``python -m bench datasets build NAME [--profile P] [--out DIR] [--set key=value ...] [--calibration F]``."""
-    overrides = _build_overrides(name, assignments)
+              calibration: Path | None = None, imaging: str | None = None) -> int:
+    """``python -m bench datasets build NAME [--profile P] [--out DIR] [--set key=value ...] [--calibration F]
+    [--imaging PRESET]`` (``imaging``: the preset unless ``--set preset=`` gives one)."""
+    overrides = with_preset(_registry().get("datasets", name), _build_overrides(name, assignments), imaging)
     path = dataset_path(name, root=root, overrides=overrides, profile=profile, calibration=calibration)
     existed = is_complete(path)
     problem = check_entry(path) if existed else None

@@ -12,6 +12,8 @@ baseline of its dataset on a headline column is flagged for that column.
 
 from __future__ import annotations
 
+import json
+
 import math
 from dataclasses import dataclass
 
@@ -89,6 +91,20 @@ def build(table: pd.DataFrame, declared: tuple[Column, ...]) -> Leaderboard:
     return Leaderboard(frame, columns)
 
 
+def imaging_conditions(table: pd.DataFrame) -> dict[str, str]:
+    """Each dataset's imaging preset(s) from its parameters (``dataset_params``), e.g. ``{"poiseuille": "lab"}``;
+    datasets without imaging (recordings) are left out."""
+    if "dataset_params" not in table:
+        return {}
+    out = {}
+    for dataset, rows in table.groupby("dataset", sort=True):
+        presets = sorted({str(json.loads(text).get("preset")) for text in rows["dataset_params"].dropna().unique()}
+                         - {"None"})
+        if presets:
+            out[str(dataset)] = ", ".join(presets)
+    return out
+
+
 def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...]) -> str:
     """The leaderboard as plain text (``*`` marks the best per dataset and column, ``!`` a real method at
     or below the floor of the baselines), then one line per failed job and per metric warning."""
@@ -110,6 +126,9 @@ def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...]) -> str:
     text = "\n".join("  ".join(str(x).ljust(w) for x, w in zip(cells, widths)) for cells in [headers, *lines])
     text += ("\n* best real method of the dataset; ! worse than the best baseline (the floor); "
              "per-instant columns at the worst instant")
+    conditions = imaging_conditions(table)
+    if conditions:
+        text += "\nimaging: " + "; ".join(f"{dataset} {preset}" for dataset, preset in conditions.items())
     failed = table[table["status"] != "ok"].drop_duplicates("job_key")
     for row in failed.itertuples():
         text += f"\nfailed: {row.method} on {row.dataset}: {row.error}"

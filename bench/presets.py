@@ -13,7 +13,8 @@ in docs/imaging.md:
   self-calibration) and Rhodamine 6G diffusion;
 * ``low_light``: ``lab`` with 300 photons per pixel of dye fluorescence.
 
-The default preset is ``ideal`` (SynthesisParams.preset; docs/imaging.md says why).
+The plug-ins' default preset is ``ideal`` (SynthesisParams.preset); the command line's is ``lab``
+(:data:`COMMAND_LINE_PRESET`, ``--imaging``; docs/imaging.md and docs/decisions.md say why).
 """
 
 from __future__ import annotations
@@ -40,13 +41,32 @@ PRESETS: dict[str, dict[str, Any]] = {
                   "diffusion_um2_s": RHODAMINE_6G_DIFFUSION_UM2_S},
 }
 PRESET_FIELDS = tuple(PRESETS["ideal"])
+COMMAND_LINE_PRESET = "lab"
+"""The imaging of ``run``, ``sweep`` and ``datasets build`` unless ``--imaging`` (or a dataset's own
+``--set NAME.preset=``) says otherwise: a verdict is about the conditions users record under. The
+plug-ins' own default (Python API) stays ``ideal``, the reference without any assumed camera."""
 CHOICES = {"renderer": ("exact", "montecarlo"), "contrast": ("bright", "bleached"), "optics": ("none", "fimic")}
+
+
+def check_preset(name: str) -> str:
+    """``name`` if it is a preset, else a :class:`ParameterError` listing them."""
+    if name not in PRESETS:
+        raise ParameterError(f"unknown imaging preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return name
+
+
+def with_preset(cls: type, overrides: dict[str, Any], preset: str | None) -> dict[str, Any]:
+    """``overrides`` of dataset plug-in ``cls`` with ``preset`` added where the dataset has imaging
+    (a ``preset`` field) and the overrides do not choose one; unchanged for ``preset`` None."""
+    has_imaging = "preset" in getattr(cls.Params, "__dataclass_fields__", {})
+    if preset is None or not has_imaging or "preset" in overrides:
+        return overrides
+    return {"preset": check_preset(preset), **overrides}
 
 
 def apply_preset(params: Any) -> None:
     """Fill the imaging fields of ``params`` (a frozen SynthesisParams) left at None from its preset; validate."""
-    if params.preset not in PRESETS:
-        raise ParameterError(f"unknown imaging preset {params.preset!r}; choose one of {', '.join(PRESETS)}")
+    check_preset(params.preset)
     for name, value in PRESETS[params.preset].items():
         if getattr(params, name) is None:
             object.__setattr__(params, name, value)

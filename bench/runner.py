@@ -40,6 +40,7 @@ from bench.geometry import FIMicGeometry, parse_views
 from bench.jobs import Pending, execute_jobs
 from bench.leaderboard import leaderboard_text
 from bench.params import make_params, params_dict, parse_assignments
+from bench.presets import with_preset
 from bench.recording import recording_plugin, recordings
 from bench.results import ResultStore, job_cache
 
@@ -266,6 +267,7 @@ def make_plan(
     device: str = "cpu",
     calibration: Path | None = None,
     data_root: Path | None = None,
+    imaging: str | None = None,
 ) -> Plan:
     """Resolve names and parameters; every metric of ``registry`` is computed.
 
@@ -273,7 +275,9 @@ def make_plan(
     a dataset name may be a recording imported under ``data_root``. Methods
     whose ``Params`` have a ``device`` field get ``device`` unless ``--set``
     gives one. ``calibration`` is a calibration CSV (None: thesis Table
-    2.1); ``views`` must be used lenses of it, each once. Raises
+    2.1); ``views`` must be used lenses of it, each once. ``imaging`` is the
+    imaging preset of every dataset with one whose overrides choose none
+    (None: the plug-ins' defaults). Raises
     :class:`BenchError` for unknown names, bad views or calibration and
     :class:`ParameterError` for bad overrides.
     """
@@ -289,6 +293,8 @@ def make_plan(
         for name in names:
             cls = classes.get((kind, name)) or registry.get(kind, name)
             overrides = routed.get(name, {})
+            if kind == "datasets":
+                overrides = with_preset(cls, overrides, imaging)
             values = dict(overrides)
             if kind == "methods" and "device" in {f.name for f in fields(cls.Params)}:
                 values = {"device": device, **values}
@@ -383,6 +389,7 @@ def cli_run(args: argparse.Namespace) -> tuple[int, Path]:
         device=args.device,
         calibration=args.calibration,
         data_root=args.data,
+        imaging=args.imaging,
     )
     outcome = run(plan, out=args.out, data_root=args.data, progress=not args.quiet,
                   workers=getattr(args, "workers", 1))

@@ -48,7 +48,7 @@ class PlannedPoint:
 
 
 def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_registry.Registry,
-               calibration: Path | None = None) -> list[PlannedPoint]:
+               calibration: Path | None = None, imaging: str | None = None) -> list[PlannedPoint]:
     """Every point resolved and the study checked (module :mod:`bench.study`); raises before anything runs."""
     study.check_plugins({kind: registry.names(kind) for kind in plugin_registry.KINDS})
     geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else None
@@ -58,7 +58,7 @@ def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_regi
         try:
             plan = runner.make_plan(registry, methods=point.method, datasets=point.dataset, profile=profile,
                                     assignments=list(assignments), views=point.views, device=device,
-                                    calibration=calibration)
+                                    calibration=calibration, imaging=imaging)
         except BenchError as exc:
             raise study.error(f"point {point.method} on {point.dataset} {point.labels}: {exc}") from None
         instants = dataset_instants(plan.datasets[0].params)
@@ -100,7 +100,7 @@ def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
     study = load_study(args.study)
     registry = plugin_registry.default_registry()
     planned = plan_sweep(study, profile=args.profile, device=args.device, registry=registry,
-                         calibration=args.calibration)
+                         calibration=args.calibration, imaging=args.imaging)
     out = writable_dir(Path(args.out), "results folder", "choose another with --out DIR")
     run_dir = out / sweep_id(study, args.profile, planned)
     info = {"name": study.name, "title": study.title, "rows": study.rows, "columns": study.columns,

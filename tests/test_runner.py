@@ -793,3 +793,24 @@ def test_the_meter_sees_memory_and_cpu_of_its_block():
     assert busy.peak_mem_mb - idle.peak_mem_mb > 250
     assert busy.cpu_s >= 0.2 and busy.wall_s >= 0.2 and busy.threads >= 1
     assert math.isnan(busy.peak_gpu_mem_mb)
+
+
+def test_the_command_line_images_every_dataset_under_lab_unless_told_otherwise():
+    from bench.errors import ParameterError
+    from bench.leaderboard import imaging_conditions
+    from bench.runner import make_plan
+
+    registry = plugin_registry.default_registry()
+    for command in (["run"], ["sweep", "study.toml"], ["datasets", "build", "poiseuille"]):
+        assert cli.build_parser().parse_args(command).imaging == "lab"
+    plan = make_plan(registry, methods="rld", datasets="poiseuille,turbulent", imaging="lab",
+                     assignments=["turbulent.preset=ideal"])
+    presets = {d.name: d.params.preset for d in plan.datasets}
+    assert presets == {"poiseuille": "lab", "turbulent": "ideal"}  # a dataset's own choice wins
+    assert plan.datasets[0].params.calibration_error_px == pytest.approx(0.35)  # the preset's values applied
+    assert make_plan(registry, methods="rld", datasets="poiseuille").datasets[0].params.preset == "ideal"
+    with pytest.raises(ParameterError, match="unknown imaging preset 'lob'; choose one of ideal, thesis, lab"):
+        make_plan(registry, methods="rld", datasets="poiseuille", imaging="lob")
+    rows = pd.DataFrame({"dataset": ["poiseuille", "turbulent"],
+                         "dataset_params": [json.dumps({"preset": p}) for p in ("lab", "ideal")]})
+    assert imaging_conditions(rows) == {"poiseuille": "lab", "turbulent": "ideal"}
