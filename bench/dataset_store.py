@@ -613,7 +613,10 @@ def cli_build(name: str, *, root: Path, assignments: list[str], progress: bool, 
     print(f"{'reused' if reused else 'rebuilt' if existed else 'built'} {path}")
     if not reused:
         times = ", ".join(f"t{i} {s:.2f} s" for i, s in enumerate(meta["generation_s"]))
-        print(f"points per beamlet {meta['points_per_beamlet']}; generation {times}")
+        sampled = any(meta.get("points_per_beamlet") or [])  # Monte Carlo renderer only
+        print(f"{meta.get('params', {}).get('preset', 'no')} imaging; "
+              + (f"points per beamlet {meta['points_per_beamlet']}; " if sampled else "")
+              + f"generation {times}")
     return 0
 
 

@@ -283,7 +283,9 @@ def add_import_parser(datasets_subparsers: Any, default_root: Path) -> None:
     p.add_argument("--dark-offset", type=float, default=0.0, help="camera dark offset, counts")
     p.add_argument("--background", choices=BACKGROUNDS, default=None, help="background of the preprocessing")
     p.add_argument("--optics", choices=("fimic", "none"), default="fimic", help="PSF model handed to the methods")
-    p.add_argument("--grid", type=int, default=256, help="eval grid voxels per axis")
+    p.add_argument("--grid", type=int, default=256,
+                   help="eval grid voxels per axis over the 1536 × 1536 × 1800 µm box (default 256, 6 µm; 64 for a "
+                        "quick look: every method runs 5-10× faster)")
     p.add_argument("--out", type=Path, default=default_root, help=f"dataset cache folder (default {default_root})")
 
 

@@ -10,9 +10,12 @@ parameter and error text escaped. The page opens with
   baselines as the floor, a real method worse than the floor flagged;
 * beside it wall time against the velocity error and the beamlet-mask NRMSE;
 
-then per dataset the cost table, per instant the metric table, XY slices at
-z = 0 µm and XZ slices at y = 250 µm (ground truth beside each job, one
-colour scale per figure), x-profiles through the central beamlet with the
+then, when the run folder holds them (``agreement.csv``,
+``recovered_velocity.csv``), the agreement between methods, as for a
+recording without ground truth; the sections handed to :func:`write_report`
+(``extra_sections``); then per dataset the cost table, per instant the
+metric table, XY slices at z = 0 µm and XZ slices at y = 250 µm (ground
+truth beside each job, one colour scale per figure), x-profiles through the central beamlet with the
 FWHM and isosurfaces at 0.5, 0.65 and 0.8 of the normalised intensity; the
 convergence (the method's loss or residual and the engine's scores of its
 iterates) against iteration and wall time, and the velocity profiles with
@@ -26,9 +29,11 @@ from the columns the metrics declared (``artifacts/*/columns.json``,
 tables the ``pair`` ones, cost tables the ``job`` ones; only the figures that
 need one particular quantity name it, in :data:`FIGURE_NAMES`.
 
-Volumes come from ``artifacts/<job>/volumes.npz`` (≤ 64³) and are shown
-after the run's intensity normalisation (:mod:`bench.normalise`), so that
-[0, 1] is a common colour scale. Every method has one colour
+The page goes to ``<results>/reports/<run-id>/index.html`` beside the run
+folder (:func:`default_report_path`). Volumes come from
+``artifacts/<job>/volumes.npz`` (≤ 64³) and are shown after the run's
+intensity normalisation (:mod:`bench.normalise`), so that [0, 1] is a
+common colour scale. Every method has one colour
 (:func:`bench.report_figures.method_colour`) in every figure.
 """
 
@@ -59,10 +64,14 @@ from bench.problem import EvalGrid
 from bench.profiles import PROFILE_NORMALISATION
 from bench.results import MANIFEST, ResultStore, atomic_write, has_jobs, read_results
 
-REPORTS_ROOT = Path(os.environ.get("FIMIC_BENCH_REPORTS", "reports"))
+REPORTS_ROOT: Path | None = Path(value) if (value := os.environ.get("FIMIC_BENCH_REPORTS")) else None
+"""Where reports go when set: ``$FIMIC_BENCH_REPORTS/<run-id>/index.html``; unset, beside the run in its results
+folder (:func:`default_report_path`)."""
+REPORTS_FOLDER = "reports"  # <results>/reports/<run-id>/index.html
+TRUTH_METHOD = "truth"  # the method (and reference) name of the ground truth in the agreement files
 SLICE_Z_UM = 0.0  # XY slice depth
 SLICE_Y_UM = 250.0  # XZ slice position: through the upper row of beamlets
-MAX_FIGURE_JOBS = 8  # volume figures show at most this many jobs (the best by the first headline column)
+MAX_FIGURE_JOBS = 8  # volume, profile, convergence and velocity figures: at most this many jobs (the best)
 META_COLUMNS = ("profile", "views", "binning", "normalisation", "device", "threads", "machine", "git_commit")
 TRUTH_PREFIX = "truth_"  # a declared column truth_<name> is <name> computed on the ground truth: a table row
 SCOPE_ORDER = ("instant", "pair", "job")  # leaderboard columns: quality per instant, per pair, then cost
@@ -84,6 +93,21 @@ class FigureNames:
     the profile legend."""
     velocity_table: str = "velocity"
     """The artifact table of the velocity metric (``<metric name>.parquet``): the velocity profiles."""
+    agreement: str = "agreement.csv"
+    agreement_columns: tuple[str, ...] = ("dataset", "instant", "method", "reference", "ssim", "nrmse")
+    agreement_scores: tuple[Column, ...] = (
+        Column("ssim", "SSIM against the reference", better="higher", digits=".4f"),
+        Column("nrmse", "NRMSE against the reference", better="lower", digits=".4g"),
+        Column("velocity_diff_pct", "velocity difference from the reference", "% of its max |u|", "lower",
+               digits=".3g"))
+    """``<run_dir>/agreement.csv`` (bench/agreement.py): each method's volume scored against a reference
+    method's volume (or the truth, reference ``truth``) per instant, what a recording without ground truth
+    allows; the scores and how to read them (a score the file lacks is left out)."""
+    recovered_velocity: str = "recovered_velocity.csv"
+    recovered_velocity_columns: tuple[str, ...] = ("dataset", "method", "pair", "beamlet", "z_um", "u_um_s",
+                                                   "v_um_s", "valid")
+    """``<run_dir>/recovered_velocity.csv`` (bench/recovered_velocity.py): the velocity (µm/s) each method's
+    own volumes show along the beamlets it found, per pair of instants and depth z (µm)."""
 
 
 FIGURE_NAMES = FigureNames()
@@ -189,19 +213,24 @@ def _job_label(method: str, labels: dict[str, Any]) -> str:
     return f"{method}[{','.join(parts)}]"
 
 
+def _view_count(views: Any) -> int | None:
+    """The number of views of a view subset (``"9,10,11"``: 3; ``"all"``: every used lens), None when the
+    text is no view list."""
+    try:
+        parsed = parse_views(str(views))
+    except BenchError:
+        return None
+    return len(FIMicGeometry.default().view_numbers) if parsed is None else len(parsed)
+
+
 def _value_order(key: str) -> Callable[[Any], tuple]:
     """Sort key of a swept value: numbers by value, view subsets by their number of views, text by text."""
-    all_views = len(FIMicGeometry.default().view_numbers)
 
     def order(value: Any) -> tuple:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return (0, float(value), "")
-        if key == "views" and isinstance(value, str):
-            try:
-                views = parse_views(value)
-            except BenchError:
-                return (2, 0.0, value)
-            return (1, float(all_views if views is None else len(views)), value)
+        if key == "views" and isinstance(value, str) and (count := _view_count(value)) is not None:
+            return (1, float(count), value)
         return (2, 0.0, str(value))
 
     return order
@@ -312,11 +341,36 @@ def _image(data: bytes, alt: str) -> str:
     return f'<img alt="{_e(alt)}" src="data:image/png;base64,{encoded}">'
 
 
+def _coloured(label: str, colour: str) -> str:
+    """``label`` (escaped) after a square of ``colour``."""
+    return f'<span class="job"><span class="swatch" style="background:{_e(colour)}"></span>{_e(label)}</span>'
+
+
 def _swatch(job: JobView) -> str:
     """The job's label after a square of its colour, tagged when it is a baseline."""
     tag = '<span class="tag">(baseline)</span>' if job.baseline else ""
-    return (f'<span class="job"><span class="swatch" style="background:{job.colour}"></span>{_e(job.label)}'
-            f"</span>{tag}")
+    return _coloured(job.label, job.colour) + tag
+
+
+def _method_colour(method: str) -> str:
+    """A method's colour (:func:`bench.report_figures.method_colour`); the truth's for ``truth``, the name
+    the agreement files give the exact volumes and velocity."""
+    return figures.TRUTH_COLOUR if method == TRUTH_METHOD else figures.method_colour(method)
+
+
+def _read_csv(path: Path, columns: Sequence[str]) -> tuple[pd.DataFrame | None, str]:
+    """The CSV file at ``path`` and "" when it holds ``columns``; (None, "") when it does not exist, (None, a
+    note) when it cannot be read or lacks a column."""
+    if not path.exists():
+        return None, ""
+    try:
+        frame = pd.read_csv(path)
+    except (OSError, ValueError) as error:
+        return None, _note(f"{path.name} cannot be read ({error}): it is left out.")
+    missing = [c for c in columns if c not in frame]
+    if missing:
+        return None, _note(f"{path.name} has no column {', '.join(missing)}: it is left out.")
+    return frame, ""
 
 
 @dataclass
@@ -447,10 +501,13 @@ class Report:
         return anchor
 
     # ---------------------------------------------------------- page
-    def html(self) -> str:
-        """The page: header, leaderboard, contents, study, datasets, failures, warnings, metadata."""
+    def html(self, extra_sections: Sequence[tuple[str, str]] = ()) -> str:
+        """The page: header, leaderboard, contents, agreement between methods, the ``extra_sections`` (title,
+        HTML body), study, datasets, failures, warnings, metadata."""
         head = [self._header(), self._leaderboard()]
-        body = []
+        body = [self._agreement()]
+        for title, section_body in extra_sections:
+            body.append(_section("extra", self._anchor(2, "extra", title), title, section_body, 2))
         work = [(d, i, t) for d in self.datasets() for i, t in self.instants(d)]
         with tqdm(total=len(work) + len(self.datasets()), desc="report", unit="section",
                   disable=not self.progress, leave=False) as bar:
@@ -626,20 +683,23 @@ class Report:
                    "with the truth's); baselines in grey.</p>")
         return _section("metrics", anchor, "Metrics", self._column_table(jobs, columns, instant) + caption, 4)
 
-    def _figure_jobs(self, jobs: list[JobView], instant: int) -> tuple[list[JobView], str]:
-        """The jobs with a stored reconstruction, at most :data:`MAX_FIGURE_JOBS` (best :attr:`ranking`
-        first), and a note."""
-        stored = [j for j in jobs if j.ok and j.volume("recon", instant) is not None]
+    def _figure_jobs(self, jobs: list[JobView], instant: int | None,
+                     stored: Callable[[JobView], bool] | None = None) -> tuple[list[JobView], str]:
+        """The successful jobs with what a figure draws (default: a stored reconstruction at ``instant``), at
+        most :data:`MAX_FIGURE_JOBS` (ranked by :attr:`ranking` at ``instant``, None: at its first instant
+        with a value; shown in the jobs' order), and a note."""
+        has = stored or (lambda j: j.volume("recon", instant) is not None)
+        candidates = [j for j in jobs if j.ok and has(j)]
         column = self.ranking
-        if len(stored) <= MAX_FIGURE_JOBS or column is None:
-            return stored[:MAX_FIGURE_JOBS], ""
+        if len(candidates) <= MAX_FIGURE_JOBS or column is None:
+            return candidates[:MAX_FIGURE_JOBS], ""
         sign = -1.0 if column.better == "higher" else 1.0
-        ranked = sorted(stored, key=lambda j: sign * float(v) if _finite(v := j.value(column.name, instant))
+        ranked = sorted(candidates, key=lambda j: sign * float(v) if _finite(v := j.value(column.name, instant))
                         else math.inf)
         chosen = set(id(j) for j in ranked[:MAX_FIGURE_JOBS])
-        note = _note(f"{len(stored)} jobs have volumes; the figure shows the {MAX_FIGURE_JOBS} with the best "
-                     f"{column.label}.")
-        return [j for j in stored if id(j) in chosen], note
+        note = _note(f"{len(candidates)} jobs have data for this figure; it shows the {MAX_FIGURE_JOBS} with the "
+                     f"best {column.label}.")
+        return [j for j in candidates if id(j) in chosen], note
 
     def _volume_panels(self, jobs: list[JobView], instant: int) -> tuple[list[figures.Panel], EvalGrid | None, bool]:
         """Normalised volume panels, the truth first when stored; the grid; whether the truth is shown."""
@@ -681,48 +741,121 @@ class Report:
     def _profiles(self, dataset: str, instant: int, jobs: list[JobView]) -> str:
         anchor = self._id("profiles", dataset, instant)
         title = "x-profiles through the central beamlet"
-        curves, truth, notes = [], None, []
-        truth_fwhm: dict[float, float] = {}
+        tables = {}
         for job in jobs:
             table = job.table("profiles") if job.ok else None
-            if table is None:
-                continue
-            table = table[table["instant"] == instant] if "instant" in table else table
-            if not len(table):
-                continue
+            if table is not None and "instant" in table:
+                table = table[table["instant"] == instant]
+            if table is not None and len(table):
+                tables[job.key] = table
+        shown, note = self._figure_jobs(jobs, instant, lambda j: j.key in tables)
+        if not shown:
+            return _section("profiles", anchor, title, _note("No stored profiles (profiles.parquet) for this instant."),
+                            4)
+        curves, truth, notes = [], None, [note]
+        truth_fwhm: dict[float, float] = {}
+        for job in shown:
+            table = tables[job.key]
             depths = sorted(set(table["z_um"]))
             fwhm = {z: float(job.value(FIGURE_NAMES.fwhm.format(z=z), instant)) for z in depths}
             curves.append(figures.ProfileCurve(job.label, job.colour, table, fwhm))
             if truth is None and "truth" in table and table["truth"].notna().any():
                 truth = table
                 truth_fwhm = {z: float(job.value(FIGURE_NAMES.fwhm_truth.format(z=z), instant)) for z in depths}
-        if not curves:
-            return _section("profiles", anchor, title, _note("No stored profiles (profiles.parquet) for this instant."),
-                            4)
         if truth is None:
             notes.append(_note("No ground truth in this run: the true profile and its FWHM are omitted."))
         depths = sorted(set().union(*(set(c.table["z_um"]) for c in curves)))
         image = figures.profiles(curves, truth, truth_fwhm, depths)
         return _section("profiles", anchor, title, "".join(notes) + _image(image, title), 4)
 
+    # ---------------------------------------------------------- agreement between methods
+    def _agreement(self) -> str:
+        """Methods against each other, where no ground truth is needed: per dataset the worst-instant scores
+        of :data:`FIGURE_NAMES` ``agreement`` (method × reference) and the velocity u(z) each method's volumes
+        show (``recovered_velocity``); "" when the run has neither file."""
+        scores, score_note = _read_csv(self.run_dir / FIGURE_NAMES.agreement, FIGURE_NAMES.agreement_columns)
+        speeds, speed_note = _read_csv(self.run_dir / FIGURE_NAMES.recovered_velocity,
+                                       FIGURE_NAMES.recovered_velocity_columns)
+        if not (score_note or speed_note) and scores is None and speeds is None:
+            return ""
+        title = "Agreement between methods"
+        anchor = self._anchor(2, "agreement", title)
+        parts = [score_note, speed_note,
+                 "<p>Each method's volume against a reference method's volume, as for a recording without ground "
+                 "truth: per dataset the score at the instant where the two agree least (that instant in "
+                 "brackets), and the streamwise velocity each method's own volumes show along the beamlets it "
+                 "found (valid slices only).</p>"]
+        frames = [f for f in (scores, speeds) if f is not None]
+        for dataset in dict.fromkeys(str(d) for f in frames for d in f["dataset"]):
+            parts.append(f"<h3>{_e(dataset)}</h3>")
+            if scores is not None and len(rows := scores[scores["dataset"].astype(str) == dataset]):
+                parts += [self._agreement_table(rows, column) for column in FIGURE_NAMES.agreement_scores
+                          if column.name in rows]
+            if speeds is not None and len(rows := speeds[speeds["dataset"].astype(str) == dataset]):
+                parts.append(self._recovered_velocity(dataset, rows))
+        return _section("agreement", anchor, title, "".join(parts), 2)
+
+    @staticmethod
+    def _agreement_table(rows: pd.DataFrame, column: Column) -> str:
+        """Method × reference: the worst value of ``column`` over the instants, and that instant."""
+        methods = list(dict.fromkeys(str(m) for m in rows["method"]))
+        named = set(str(r) for r in rows["reference"])
+        # the truth first, then the methods in their order, then any other reference
+        references = list(dict.fromkeys(r for r in (TRUTH_METHOD, *methods, *sorted(named)) if r in named))
+        cells_of = []
+        for method in methods:
+            cells = [Cell(_coloured(method, _method_colour(method)), ("text",))]
+            for reference in references:
+                pair = rows[(rows["method"].astype(str) == method) & (rows["reference"].astype(str) == reference)]
+                pair = pair[pd.to_numeric(pair[column.name], errors="coerce").notna()]
+                if not len(pair):
+                    cells.append(Cell("–"))
+                    continue
+                values = pd.to_numeric(pair[column.name])
+                worst = pair.loc[values.idxmin() if column.better == "higher" else values.idxmax()]
+                cells.append(Cell(f"{_e(column.text(float(worst[column.name])))} "
+                                  f'<span class="tag">(t{_e(worst["instant"])})</span>'))
+            cells_of.append(("", cells))
+        better = {"higher": "higher is better", "lower": "lower is better"}.get(column.better, "")
+        return (f"<h4>{_e(column.heading)} ({_e(better)}), worst instant</h4>"
+                + _table(["method \\ reference", *references], cells_of))
+
+    @staticmethod
+    def _recovered_velocity(dataset: str, rows: pd.DataFrame) -> str:
+        """u(z) per beamlet, one colour per method (a series per pair of instants when there are several)."""
+        pairs = list(dict.fromkeys(rows["pair"]))
+        series = []
+        truth_first = rows.assign(method=rows["method"].astype(str)).sort_values(
+            "method", key=lambda m: m != TRUTH_METHOD, kind="stable")
+        for (method, pair), table in truth_first.groupby(["method", "pair"], sort=False):
+            label = method if len(pairs) == 1 else f"{method} (pair {pair})"
+            series.append(figures.Series(label, _method_colour(method), table))
+        title = f"{dataset}: velocity recovered by each method"
+        image = figures.velocity(series, None, None, lambda z: z, "z (µm)")
+        return f"<h4>{_e(title)}</h4>" + _image(image, title)
+
     # ---------------------------------------------------------- per dataset
     def _convergence(self, dataset: str) -> str:
         title = f"{dataset}: convergence"
         anchor = self._anchor(3, "convergence", title, dataset)
-        series = [figures.Series(j.label, j.colour, h) for j in self.jobs_of(dataset)
-                  if j.ok and (h := j.table("history")) is not None and {"iteration", "wall_s", "instant"} <= set(h)]
+        needed = {"iteration", "wall_s", "instant"}
+        histories = {j.key: h for j in self.jobs_of(dataset)
+                     if j.ok and (h := j.table("history")) is not None and needed <= set(h)}
+        shown, note = self._figure_jobs(self.jobs_of(dataset), None, lambda j: j.key in histories)
+        series = [figures.Series(j.label, j.colour, histories[j.key]) for j in shown]
         columns = [c for c in self.columns if c.headline and c.scope != "job"
                    and any(c.name in s.table and s.table[c.name].notna().any() for s in series)]
         with_error = any(figures.diagnostic_column(s.table) for s in series)
         if not columns and not with_error:
             return _section("convergence", anchor, title, _note(
                 "No job stored a history (history.parquet) with a score or a loss or residual."))
-        notes = "" if columns else _note("No engine scores in the histories (no ground truth): only the methods' "
-                                         "own loss or residual is plotted.")
-        caption = ("<p>Top row: each method's own diagnostic, the projection residual ‖b − Ax‖/‖b‖ (classical "
-                   "methods) or the training loss (neural fields). Below: the headline metrics of the iterates each "
-                   "method handed to the engine, scored by the same metric plug-ins, with the same normalisation, "
-                   "as the tables (per-pair metrics drawn once). Line style: instant (solid t0, dashed t1).</p>")
+        notes = note + ("" if columns else _note("No engine scores in the histories (no ground truth): only the "
+                                                 "methods' own loss or residual is plotted."))
+        caption = ("<p>Top: each method's own diagnostic on its own axis, the relative projection residual "
+                   "‖b − Ax‖/‖b‖ (classical methods) and the training loss (neural fields). Below: the headline "
+                   "metrics of the iterates each method handed to the engine, scored by the same metric plug-ins, "
+                   "with the same normalisation, as the tables (per-pair metrics drawn once). Line style: instant "
+                   "(solid t0, dashed t1).</p>")
         image = figures.convergence(series, columns)
         return _section("convergence", anchor, title, notes + caption + _image(image, title))
 
@@ -740,10 +873,10 @@ class Report:
             "<p>Metrics of the pair of instants; the ground-truth row is the same metric on the true volumes, the "
             "floor that correlation allows on this grid.</p>") if columns else _note("No per-pair metric values.")]
         series, truth_volume, analytic = [], None, None
-        for job in jobs:
-            table = tables.get(job.key)
-            if table is None:
-                continue
+        shown, note = self._figure_jobs(jobs, None, lambda j: j.key in tables)
+        parts.append(note)
+        for job in shown:
+            table = tables[job.key]
             source = table["source"] if "source" in table else pd.Series("recon", index=table.index)
             series.append(figures.Series(job.label, job.colour, table[source == "recon"]))
             if truth_volume is None and (source == "truth").any():
@@ -824,8 +957,11 @@ class Report:
             table = self._pivot(points, key, None, column.name, instant)
             parts.append(f"<h4>{_e(column.label)} against {_e(key)}</h4>")
             parts.append(self._pivot_html(table, key, column))
-            parts.append(_image(figures.study_lines(table, colours, key=key, metric=column.heading),
-                                f"{column.label} vs {key}"))
+            counts = [_view_count(v) for v in table.index] if key == "views" else []
+            positions = counts if counts and None not in counts else None
+            image = figures.study_lines(table, colours, key=key, metric=column.heading, positions=positions,
+                                        x_label="number of views" if positions is not None else None)
+            parts.append(_image(image, f"{column.label} vs {key}"))
         if not parts:
             parts.append(_note("No successful study point: the study table is empty."))
         return "".join(parts)
@@ -916,18 +1052,27 @@ class Report:
 
 # ------------------------------------------------------------------ entry points
 def default_report_path(run_dir: Path) -> Path:
-    """``reports/<run-id>/index.html`` (``$FIMIC_BENCH_REPORTS`` replaces ``reports``)."""
-    return REPORTS_ROOT / Path(run_dir).name / "index.html"
+    """``<results>/reports/<run-id>/index.html``, ``<results>`` being the folder that holds the run folder
+    (what ``run --out`` or ``report --results`` named); ``$FIMIC_BENCH_REPORTS/<run-id>/index.html`` when that
+    is set (:data:`REPORTS_ROOT`)."""
+    run_dir = Path(run_dir)
+    root = REPORTS_ROOT if REPORTS_ROOT is not None else run_dir.parent / REPORTS_FOLDER
+    return root / run_dir.name / "index.html"
 
 
-def write_report(run_dir: Path, out: Path | None = None, *, progress: bool = False) -> Path:
+def write_report(run_dir: Path, out: Path | None = None, *, progress: bool = False,
+                 extra_sections: Sequence[tuple[str, str]] = ()) -> Path:
     """Write the HTML report of the run folder ``run_dir`` to ``out`` (default :func:`default_report_path`).
 
-    The file is written atomically; returns its path. Raises
-    :class:`BenchError` when ``run_dir`` is not a results folder.
+    ``extra_sections`` are (title, HTML body) pairs rendered, in order, as
+    sections after the leaderboard and listed in the contents; the title is
+    escaped, the body is inserted as it is (escape any text in it; the page's
+    Content-Security-Policy still forbids scripts and outside resources). The
+    file is written atomically; returns its path. Raises :class:`BenchError`
+    when ``run_dir`` is not a results folder.
     """
     report = Report.load(Path(run_dir), progress=progress)
-    page = report.html()
+    page = report.html(extra_sections)
     path = Path(out) if out is not None else default_report_path(run_dir)
     atomic_write(path, lambda p: p.write_text(page, encoding="utf-8"))
     return path

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import io
 import math
+import textwrap
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
 
@@ -81,6 +82,12 @@ def _log_axis(axis) -> None:
     axis.set_minor_formatter(NullFormatter())
 
 
+def wrap_label(label: str, width: int = 22) -> str:
+    """A job label broken into lines of at most ``width`` characters, at its parameters' commas and before
+    the ``[`` of its swept values, so that titles of neighbouring panels do not overlap."""
+    return textwrap.fill(label.replace("[", " [", 1).replace(",", ", "), width, break_long_words=True)
+
+
 def png(fig: Figure) -> bytes:
     """The figure as PNG bytes."""
     FigureCanvasAgg(fig)
@@ -94,30 +101,39 @@ def _index(grid: EvalGrid, axis: str, value_um: float) -> int:
     return int(np.argmin(np.abs(grid.axis_um(axis) - value_um)))
 
 
+SLICE_COLUMNS = 5  # panels per row of the slice figure: about 230 px each on a 1400 px page
+
+
 def slices(panels: Sequence[Panel], grid: EvalGrid, *, z_um: float, y_um: float) -> bytes:
-    """XY slice at ``z_um`` (top row) and XZ slice at ``y_um`` (bottom row) of each panel's volume.
+    """XY slice at ``z_um`` above the XZ slice at ``y_um`` of each panel's volume, at most
+    :data:`SLICE_COLUMNS` panels a row (more wrap onto further pairs of rows), titles wrapped.
 
     Every panel uses the colour scale [0, 1] of one shared colour bar.
     """
     (x0, x1), (y0, y1), (z0, z1) = grid.bounds_um
     iz, iy = _index(grid, "z", z_um), _index(grid, "y", y_um)
-    n = len(panels)
-    width = 2.6 * n + 1.0
-    fig = Figure(figsize=(width, 5.8))
-    axes = fig.subplots(2, n, squeeze=False)
+    columns = min(len(panels), SLICE_COLUMNS)
+    groups = math.ceil(len(panels) / columns)
+    fig = Figure(figsize=(2.6 * columns + 1.0, 6.2 * groups))
+    axes = fig.subplots(2 * groups, columns, squeeze=False)
     image = None
     for k, panel in enumerate(panels):
-        top, bottom, volume = axes[0, k], axes[1, k], panel.volume
+        group, column = divmod(k, columns)
+        top, bottom, volume = axes[2 * group, column], axes[2 * group + 1, column], panel.volume
         image = top.imshow(volume[iz], origin="lower", extent=(x0, x1, y0, y1), vmin=0, vmax=1, cmap="magma")
         bottom.imshow(volume[:, iy, :], origin="lower", extent=(x0, x1, z0, z1), vmin=0, vmax=1, cmap="magma")
-        top.set_title(panel.label, fontsize=9, color=panel.colour)
+        top.set_title(wrap_label(panel.label), fontsize=8, color=panel.colour)
         top.set_xlabel("x (µm)", fontsize=8)
         bottom.set_xlabel("x (µm)", fontsize=8)
         for ax in (top, bottom):
             ax.tick_params(labelsize=7)
-    axes[0, 0].set_ylabel(f"y (µm), XY at z = {grid.axis_um('z')[iz]:.0f} µm", fontsize=8)
-    axes[1, 0].set_ylabel(f"z (µm), XZ at y = {grid.axis_um('y')[iy]:.0f} µm", fontsize=8)
-    fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8, label="normalised intensity")
+    for group in range(groups):
+        axes[2 * group, 0].set_ylabel(f"y (µm), XY at z = {grid.axis_um('z')[iz]:.0f} µm", fontsize=8)
+        axes[2 * group + 1, 0].set_ylabel(f"z (µm), XZ at y = {grid.axis_um('y')[iy]:.0f} µm", fontsize=8)
+    for ax in axes.ravel()[2 * columns * (groups - 1):]:
+        if not ax.has_data():
+            ax.set_visible(False)
+    fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8 / groups, label="normalised intensity")
     return png(fig)
 
 
@@ -139,26 +155,37 @@ class ProfileCurve(Series):
 
 def profiles(curves: Sequence[ProfileCurve], truth: pd.DataFrame | None, truth_fwhm_um: Mapping[float, float],
              depths_um: Sequence[float]) -> bytes:
-    """x-profiles through the central beamlet at each depth, the truth dashed, FWHM in the legend."""
-    fig = Figure(figsize=(4.2 * len(depths_um), 3.4))
+    """x-profiles through the central beamlet at each depth, the truth dashed; one legend below the panels,
+    outside the plotted data, names each curve with its FWHM at every depth."""
+    fig = Figure(figsize=(4.2 * len(depths_um), 3.0))
     axes = fig.subplots(1, len(depths_um), squeeze=False)[0]
-    for ax, z in zip(axes, depths_um):
+    handles = []
+    for k, (ax, z) in enumerate(zip(axes, depths_um)):
         if truth is not None:
             rows = truth[truth["z_um"] == z]
-            ax.plot(rows["x_um"], rows["truth"], "--", color=TRUTH_COLOUR,
-                    label=f"truth ({_fwhm_text(truth_fwhm_um.get(z))})")
+            line, = ax.plot(rows["x_um"], rows["truth"], "--", color=TRUTH_COLOUR)
+            if not k:
+                handles.append((line, f"truth: {_fwhm_list(truth_fwhm_um, depths_um)}"))
         for curve in curves:
             rows = curve.table[curve.table["z_um"] == z]
-            ax.plot(rows["x_um"], rows["recon"], "-", color=curve.colour,
-                    label=f"{curve.label} ({_fwhm_text(curve.fwhm_um.get(z))})")
+            line, = ax.plot(rows["x_um"], rows["recon"], "-", color=curve.colour)
+            if not k:
+                handles.append((line, f"{curve.label}: {_fwhm_list(curve.fwhm_um, depths_um)}"))
         ax.set_title(f"z = {z:g} µm", fontsize=9)
         ax.set_xlabel("x (µm)", fontsize=8)
         ax.tick_params(labelsize=7)
-        ax.legend(fontsize=6, title="FWHM", title_fontsize=6)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("normalised intensity", fontsize=8)
+    depths = ", ".join(f"{z:g}" for z in depths_um)
+    fig.legend([h for h, _ in handles], [t for _, t in handles], loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=min(len(handles), 3), fontsize=7, title=f"FWHM at z = {depths} µm", title_fontsize=7)
     fig.tight_layout()
     return png(fig)
+
+
+def _fwhm_list(fwhm_um: Mapping[float, float], depths_um: Sequence[float]) -> str:
+    """``92 / 91 / 92 µm``: the FWHM (µm) at each depth, ``—`` where undefined."""
+    return " / ".join(_fwhm_text(fwhm_um.get(z)).removesuffix(" µm") for z in depths_um) + " µm"
 
 
 def _fwhm_text(value: float | None) -> str:
@@ -166,7 +193,8 @@ def _fwhm_text(value: float | None) -> str:
 
 
 def isosurfaces(panels: Sequence[Panel], grid: EvalGrid, levels: Sequence[float] = ISO_LEVELS) -> bytes:
-    """Isosurfaces (marching cubes) of each normalised volume: one row per level, one column per volume.
+    """Isosurfaces (marching cubes) of each normalised volume: one row per volume, one column per level, each
+    panel about 400 px wide with its x, y and z axes labelled in µm.
 
     Each surface is opaque, in its panel's colour, shaded by a light from the
     upper left, so that nested levels do not blend into one another.
@@ -175,33 +203,45 @@ def isosurfaces(panels: Sequence[Panel], grid: EvalGrid, levels: Sequence[float]
     origin = np.array([grid.axis_um(a)[0] for a in "zyx"])
     spacing = tuple(grid.spacing_um[::-1])  # (dz, dy, dx)
     light = LightSource(azdeg=315, altdeg=45)
-    fig = Figure(figsize=(2.4 * len(panels), 2.9 * len(levels)))
-    for row, level in enumerate(levels):
-        for col, panel in enumerate(panels):
-            ax = fig.add_subplot(len(levels), len(panels), row * len(panels) + col + 1, projection="3d")
+    fig = Figure(figsize=(4.4 * len(levels), 4.0 * len(panels)))
+    for row, panel in enumerate(panels):
+        for col, level in enumerate(levels):
+            ax = fig.add_subplot(len(panels), len(levels), row * len(levels) + col + 1, projection="3d")
             volume = panel.volume
             if volume.min() < level < volume.max():
                 vertices, faces, _, _ = marching_cubes(volume, level, spacing=spacing)
                 xyz = (vertices + origin)[:, ::-1]
                 ax.add_collection3d(Poly3DCollection(xyz[faces], facecolors=panel.colour, edgecolor="none",
                                                      shade=True, lightsource=light))
+            else:
+                ax.text2D(0.5, 0.5, f"no voxel crosses level {level:g}", transform=ax.transAxes, ha="center",
+                          fontsize=8, color="#a00")
             ax.set_xlim(x0, x1)
             ax.set_ylim(y0, y1)
             ax.set_zlim(z0, z1)
-            ax.set_box_aspect((x1 - x0, y1 - y0, z1 - z0))
-            ax.set_title(f"{panel.label}\nlevel {level:g}", fontsize=8)
-            for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
-                axis.set_major_locator(MaxNLocator(3))
-            ax.tick_params(labelsize=5, pad=0)
+            ax.set_box_aspect((x1 - x0, y1 - y0, z1 - z0), zoom=0.85)
+            ax.set_title(f"{wrap_label(panel.label, 40)}: level {level:g}", fontsize=9, color=panel.colour)
+            for axis, name in zip((ax.xaxis, ax.yaxis, ax.zaxis), "xyz"):
+                axis.set_major_locator(MaxNLocator(4))
+                axis.set_label_text(f"{name} (µm)", fontsize=8)
+                axis.labelpad = 2
+            ax.tick_params(labelsize=7, pad=0)
+    fig.subplots_adjust(left=0.02, right=0.96, bottom=0.02, top=0.97, wspace=0.05, hspace=0.12)
     return png(fig)
 
 
 INSTANT_STYLES = ("-", "--", ":", "-.")
 
 
+DIAGNOSTICS = {"residual": "relative residual ‖b − Ax‖/‖b‖", "loss": "training loss"}
+"""The methods' own diagnostics (history columns) and their axis labels: classical methods report the relative
+projection residual, neural fields their training loss; each gets its own row of the convergence figure."""
+
+
 def convergence(series: Sequence[Series], columns: Sequence[Column]) -> bytes:
-    """The method's own loss or residual (top row, log axis) and each of ``columns`` (the engine's scores of
-    the reported iterates) against iteration (left) and wall time (right).
+    """The methods' own diagnostics (top rows, log axes: the residual and the training loss each on its own
+    axis) and each of ``columns`` (the engine's scores of the reported iterates) against iteration (left)
+    and wall time (s, right).
 
     Each table holds ``instant``, ``iteration``, ``wall_s``, ``residual`` or
     ``loss`` where the method reports one, and the scored columns; instants
@@ -209,21 +249,22 @@ def convergence(series: Sequence[Series], columns: Sequence[Column]) -> bytes:
     Iterations use a symmetric-log axis (iteration 0, the start volume, is
     kept), wall time a log axis.
     """
-    with_error = any(diagnostic_column(s.table) for s in series)
-    rows: list[Column | None] = ([None] if with_error else []) + list(columns)
+    used = {diagnostic_column(s.table) for s in series}
+    rows: list[Column | str] = [name for name in DIAGNOSTICS if name in used] + list(columns)
     fig = Figure(figsize=(10.5, 0.6 + 2.6 * len(rows)))
     axes = fig.subplots(len(rows), 2, squeeze=False)
     instants: set[int] = set()
     for row, column in enumerate(rows):
+        name = column if isinstance(column, str) else column.name
+        per_instant = isinstance(column, str) or column.scope == "instant"
         for col, x_name in enumerate(("iteration", "wall_s")):
             ax = axes[row, col]
             for s in series:
-                name = diagnostic_column(s.table) if column is None else column.name
-                if name is None or name not in s.table:
+                if name not in s.table or (isinstance(column, str) and diagnostic_column(s.table) != name):
                     continue
                 groups = s.table.groupby("instant")
                 for instant, points in groups:
-                    if column is not None and column.scope != "instant" and instant != min(groups.groups):
+                    if not per_instant and instant != min(groups.groups):
                         continue
                     points = points[["iteration", "wall_s", name]].dropna()
                     if x_name == "wall_s":
@@ -240,10 +281,10 @@ def convergence(series: Sequence[Series], columns: Sequence[Column]) -> bytes:
             else:
                 ax.set_xscale("log")
                 _log_axis(ax.xaxis)
-            if column is None:
+            if isinstance(column, str):
                 ax.set_yscale("log")
                 _log_axis(ax.yaxis)
-            ax.set_ylabel("loss or residual ‖b − Ax‖/‖b‖" if column is None else _axis_label(column), fontsize=8)
+            ax.set_ylabel(DIAGNOSTICS[column] if isinstance(column, str) else _axis_label(column), fontsize=8)
             ax.set_xlabel("iteration" if x_name == "iteration" else "wall time (s)", fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3, which="both")
@@ -262,8 +303,8 @@ def _axis_label(column: Column) -> str:
 
 
 def diagnostic_column(table: pd.DataFrame) -> str | None:
-    """``loss`` (neural fields) or ``residual`` (classical methods), whichever the history has."""
-    return next((c for c in ("loss", "residual") if c in table and table[c].notna().any()), None)
+    """The :data:`DIAGNOSTICS` column the history has (``residual`` or ``loss``), None without one."""
+    return next((c for c in DIAGNOSTICS if c in table and table[c].notna().any()), None)
 
 
 @dataclass(frozen=True)
@@ -319,66 +360,116 @@ def time_quality(points: Sequence[Point], time_column: Column, columns: Sequence
     return png(fig)
 
 
+VELOCITY_UNITS = ((1e6, "m/s"), (1e3, "mm/s"), (1.0, "µm/s"))  # (µm/s per unit, name), largest first
+
+
+def velocity_unit(max_abs_um_s: float) -> tuple[float, str]:
+    """The unit of a velocity axis whose largest magnitude is ``max_abs_um_s`` (µm/s): the largest of
+    :data:`VELOCITY_UNITS` that is at most that magnitude (µm/s for zero or non-finite), as (µm/s per unit,
+    name)."""
+    return next(((f, n) for f, n in VELOCITY_UNITS if math.isfinite(max_abs_um_s) and max_abs_um_s >= f),
+                VELOCITY_UNITS[-1])
+
+
+def _valid(table: pd.DataFrame) -> pd.Series:
+    """The table's ``valid`` flags as booleans (all valid without the column)."""
+    return table["valid"].astype(bool) if "valid" in table else pd.Series(True, index=table.index)
+
+
 def velocity(series: Sequence[Series], truth_volume: pd.DataFrame | None, analytic: pd.DataFrame | None,
              coordinate: Callable[[np.ndarray], np.ndarray], coordinate_label: str) -> bytes:
     """Streamwise velocity u against depth per beamlet: each method, the truth volume's estimate, the flow.
 
-    Tables hold ``beamlet``, ``x0_um``, ``y0_um``, ``z_um``, ``u_um_s`` and
-    ``valid`` (rejected slices are not drawn); ``analytic`` holds
-    ``true_u_um_s``. ``coordinate`` maps z (µm) onto the abscissa.
+    Tables hold ``beamlet``, ``z_um``, ``u_um_s`` (µm/s), ``valid`` (rejected
+    slices are not drawn) and, when known, the beamlet's ``x0_um`` and
+    ``y0_um``; ``analytic`` holds ``true_u_um_s``. ``coordinate`` maps z (µm)
+    onto the abscissa. The velocity axis is in µm/s, mm/s or m/s
+    (:func:`velocity_unit`) with plain tick labels; a panel names the series
+    whose every slice there was rejected.
     """
     tables = [s.table for s in series] + [t for t in (truth_volume, analytic) if t is not None]
     beamlets = sorted(set().union(*(set(t["beamlet"]) for t in tables)))
+    drawn = [t.loc[_valid(t), "u_um_s"] for t in [s.table for s in series] + [truth_volume] if t is not None]
+    if analytic is not None:
+        drawn.append(analytic["true_u_um_s"])
+    magnitudes = np.abs(np.concatenate([np.asarray(d, dtype=float) for d in drawn])) if drawn else np.array([])
+    finite = magnitudes[np.isfinite(magnitudes)]
+    factor, unit = velocity_unit(float(finite.max()) if finite.size else 0.0)
     columns = min(3, len(beamlets))
     rows = math.ceil(len(beamlets) / columns)
     fig = Figure(figsize=(4.0 * columns, 3.2 * rows))
     axes = fig.subplots(rows, columns, squeeze=False).ravel()
+    handles: dict[str, Line2D] = {}
     for ax, beamlet in zip(axes, beamlets):
+        lines = []
         if analytic is not None:
             line = analytic[analytic["beamlet"] == beamlet].sort_values("z_um")
-            ax.plot(coordinate(line["z_um"].to_numpy()), line["true_u_um_s"], "-", color=TRUTH_COLOUR, lw=1.5,
-                    label="flow (advected centre line)")
+            lines += ax.plot(coordinate(line["z_um"].to_numpy()), line["true_u_um_s"] / factor, "-",
+                             color=TRUTH_COLOUR, lw=1.5, label="flow (advected centre line)")
         if truth_volume is not None:
-            points = truth_volume[(truth_volume["beamlet"] == beamlet) & truth_volume["valid"]]
-            ax.plot(coordinate(points["z_um"].to_numpy()), points["u_um_s"], "x", color="grey", ms=4,
-                    label="ground-truth volumes")
+            points = truth_volume[(truth_volume["beamlet"] == beamlet) & _valid(truth_volume)]
+            lines += ax.plot(coordinate(points["z_um"].to_numpy()), points["u_um_s"] / factor, "x", color="grey",
+                             ms=4, label="ground-truth volumes")
+        rejected = []
         for s in series:
-            points = s.table[(s.table["beamlet"] == beamlet) & s.table["valid"]].sort_values("z_um")
-            ax.plot(coordinate(points["z_um"].to_numpy()), points["u_um_s"], ".-", color=s.colour, ms=3, lw=0.8,
-                    label=s.label)
+            here = s.table[s.table["beamlet"] == beamlet]
+            points = here[_valid(here)].sort_values("z_um")
+            if len(here) and not len(points):
+                rejected.append(s.label)
+            lines += ax.plot(coordinate(points["z_um"].to_numpy()), points["u_um_s"] / factor, ".-",
+                             color=s.colour, ms=3, lw=0.8, label=s.label)
+        handles.update({line.get_label(): line for line in lines})
+        if rejected:
+            empty = not any(len(line.get_xdata()) for line in lines)
+            ax.text(0.5 if empty else 0.02, 0.5 if empty else 0.03,
+                    "every slice rejected:\n" + "\n".join(wrap_label(r, 40) for r in rejected), fontsize=7,
+                    ha="center" if empty else "left", va="center" if empty else "bottom", transform=ax.transAxes,
+                    color="#a00", bbox={"facecolor": "white", "edgecolor": "#a00", "alpha": 0.85})
+            if empty:  # no scale to read
+                ax.set_xticks([])
+                ax.set_yticks([])
         first = next(t for t in tables if beamlet in set(t["beamlet"]))
         centre = first[first["beamlet"] == beamlet].iloc[0]
-        ax.set_title(f"beamlet {beamlet} at ({centre['x0_um']:.0f}, {centre['y0_um']:.0f}) µm", fontsize=8)
+        where = (f" at ({centre['x0_um']:.0f}, {centre['y0_um']:.0f}) µm" if {"x0_um", "y0_um"} <= set(first)
+                 else "")
+        ax.set_title(f"beamlet {beamlet}{where}", fontsize=8)
         ax.set_xlabel(coordinate_label, fontsize=8)
-        ax.set_ylabel("u (µm/s)", fontsize=8)
+        ax.set_ylabel(f"u ({unit})", fontsize=8)
+        ax.ticklabel_format(axis="y", style="plain", useOffset=False)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     for ax in axes[len(beamlets):]:
         ax.set_visible(False)
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4, fontsize=7)
+    fig.legend(list(handles.values()), list(handles), loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4,
+               fontsize=7)
     fig.tight_layout()
     return png(fig)
 
 
-def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, metric: str) -> bytes:
+def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, metric: str,
+                positions: Sequence[float] | None = None, x_label: str | None = None) -> bytes:
     """``metric`` against the swept ``key``: one line per column of ``table`` (index: the key's values).
 
-    A numeric index is drawn to scale (log₂ when it spans more than a factor
-    16), any other as evenly spaced categories in the table's order.
+    ``positions`` (one number per index value, e.g. the number of views of a
+    view subset) and ``x_label`` replace the index and the key on the x axis.
+    A numeric abscissa is drawn to scale (log₂ when it spans more than a
+    factor 16), any other as evenly spaced categories in the table's order.
     """
     fig = Figure(figsize=(6.0, 3.6))
     ax = fig.subplots()
-    values = list(table.index)
-    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    values = list(table.index) if positions is None else list(positions)
+    numeric = all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in values)
     x = np.asarray(values, dtype=float) if numeric else np.arange(len(values))
     for name in table.columns:
         ax.plot(x, table[name].to_numpy(dtype=float), "o-", color=colours.get(name), label=str(name))
     if numeric and x.min() > 0 and x.max() / x.min() > 16:
         ax.set_xscale("log", base=2)
+    if numeric and positions is not None:
+        ax.set_xticks(sorted(set(x)), [f"{v:g}" for v in sorted(set(x))])
+        ax.xaxis.set_minor_formatter(NullFormatter())
     if not numeric:
         ax.set_xticks(x, [str(v) for v in values], rotation=30, ha="right", fontsize=7)
-    ax.set_xlabel(key, fontsize=8)
+    ax.set_xlabel(x_label or key, fontsize=8)
     ax.set_ylabel(metric, fontsize=8)
     ax.tick_params(labelsize=7)
     ax.grid(alpha=0.3)

@@ -3,6 +3,7 @@ failures and metric warnings, missing truth, a plug-in's declared column, sweeps
 
 from __future__ import annotations
 
+import argparse
 import ast
 import base64
 import inspect
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import matplotlib.image
 import numpy as np
+from matplotlib.colors import to_hex
 import pandas as pd
 import pytest
 
@@ -327,8 +329,9 @@ def test_the_page_is_self_contained(report_page):
     assert not re.search(r"https?://", text)
     assert "<script" not in text.lower() and "<link" not in text.lower()
     sources = images(text)
-    # time-quality; slices, profiles and isosurfaces at two instants; convergence; velocity
-    assert len(sources) == 9
+    # time-quality; the velocity each method recovers (agreement); slices, profiles and isosurfaces at two
+    # instants; convergence; velocity
+    assert len(sources) == 10
     for src in sources:
         picture = decoded_png(src)
         assert picture.ndim == 3 and min(picture.shape[:2]) > 100
@@ -402,7 +405,7 @@ def test_a_run_without_ground_truth_omits_what_needs_it(blind_page):
     assert any("correlation floor" in n for n in notes)
     assert "ground truth</td>" not in text and PLUGIN_LABEL not in text
     assert sections(text)[:2] == ["leaderboard", "timequality"] and len(images(section(text, "timequality"))) == 1
-    assert sections(text).count("slices") == 2 and len(images(text)) == 9
+    assert sections(text).count("slices") == 2 and len(images(text)) == 10
     assert not re.search(r"https?://", text)
 
 
@@ -464,6 +467,211 @@ def test_a_view_sweep_orders_the_subsets_by_their_number_of_views(tmp_path):
     assert len(images(body)) == 2  # line plot and time bars
 
 
+def test_the_view_study_plots_against_the_number_of_views_and_bars_keep_the_method_colours(tmp_path, drawn):
+    study = {"name": "views", "title": "Views", "rows": "views", "columns": None, "metric": "ssim", "instant": 0}
+    points = [(method, {"views": views}, 0.7) for method in ("mart", "sart") for views in ("1-19", "10", "9,10,11")]
+    text = write_report(write_sweep(tmp_path, "views", study, points), tmp_path / "v.html").read_text()
+    (line_plot,) = [f.axes[0] for f in drawn if f.axes[0].get_xlabel() == "number of views"]
+    assert [t.get_text() for t in line_plot.get_xticklabels()] == ["1", "3", "19"]
+    assert [list(line.get_xdata()) for line in line_plot.get_lines()] == [[1.0, 3.0, 19.0]] * 2
+    (bars,) = [f.axes[0] for f in drawn if f.axes[0].get_xlabel() == "wall time per job (s)"]
+    swatch = r'background:(#[0-9a-f]{6})"></span>((?:mart|sart)\[[^<]*)<'
+    swatches = dict(re.findall(swatch, section(text, "leaderboard")))
+    labels = [t.get_text() for t in bars.get_yticklabels()]
+    colours = [to_hex(patch.get_facecolor()) for patch in bars.patches]
+    assert {label: colour for label, colour in zip(labels, colours)} == {v: k for k, v in swatches.items()}
+    assert not {c for lab, c in zip(labels, colours) if lab.startswith("mart")} & \
+        {c for lab, c in zip(labels, colours) if lab.startswith("sart")}
+
+
+# ------------------------------------------------------------------ the figures, as drawn
+@pytest.fixture
+def drawn(monkeypatch) -> list:
+    """Every matplotlib figure the report draws during the test, in order, after it was rendered."""
+    figures_drawn = []
+    render = report_figures.png
+
+    def keep(fig):
+        data = render(fig)
+        figures_drawn.append(fig)
+        return data
+
+    monkeypatch.setattr(report_figures, "png", keep)
+    return figures_drawn
+
+
+def extents(fig, artists) -> list:
+    renderer = fig.canvas.get_renderer()
+    return [a.get_window_extent(renderer) for a in artists]
+
+
+def no_overlap(boxes) -> bool:
+    return not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+
+
+SWEEP_LABELS = [f"rld[iterations={n},relaxation={r}]" for n in (6, 8, 10) for r in (0.75, 1.25, 1.5)]
+
+
+def gaussian_profiles(depths=(-700.0, 0.0, 700.0)) -> pd.DataFrame:
+    x = np.linspace(-750.0, 750.0, 61)
+    peak = np.exp(-0.5 * (x / 38.0) ** 2)
+    return pd.DataFrame({"z_um": np.repeat(depths, len(x)), "x_um": np.tile(x, len(depths)),
+                         "recon": np.tile(peak, len(depths)), "truth": np.tile(peak, len(depths))})
+
+
+def test_the_profile_legend_lies_below_the_panels_not_on_the_peak(drawn):
+    table = gaussian_profiles()
+    curves = [report_figures.ProfileCurve(label, "#1f77b4", table, {-700.0: 92.0, 0.0: 91.0, 700.0: 92.0})
+              for label in SWEEP_LABELS]
+    report_figures.profiles(curves, table, {-700.0: 91.0, 0.0: 91.0, 700.0: 91.0}, [-700.0, 0.0, 700.0])
+    (fig,) = drawn
+    assert all(ax.get_legend() is None for ax in fig.axes) and len(fig.legends) == 1
+    (legend,) = extents(fig, fig.legends)
+    assert not any(legend.overlaps(ax) for ax in extents(fig, fig.axes))
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert texts[0] == "truth: 91 / 91 / 91 µm" and f"{SWEEP_LABELS[0]}: 92 / 91 / 92 µm" in texts
+
+
+def test_slice_titles_of_a_sweep_do_not_overlap(drawn):
+    volume = beamlet_volumes()[0] / beamlet_volumes().max()
+    panels = [report_figures.Panel(label, volume, "#1f77b4") for label in ["ground truth", *SWEEP_LABELS]]
+    report_figures.slices(panels, GRID, z_um=0.0, y_um=250.0)
+    (fig,) = drawn
+    titled = [ax for ax in fig.axes if ax.get_title()]
+    assert len(titled) == 10
+    assert no_overlap(extents(fig, [ax.title for ax in titled]))
+    per_row = {}
+    for ax in titled:
+        per_row.setdefault(round(ax.get_position().y0, 3), []).append(ax)
+    assert max(len(row) for row in per_row.values()) <= report_figures.SLICE_COLUMNS
+
+
+def test_isosurfaces_are_wide_with_axes_in_micrometres(drawn):
+    volume = beamlet_volumes()[0] / beamlet_volumes().max()
+    report_figures.isosurfaces([report_figures.Panel(n, volume, "#1f77b4") for n in ("ground truth", "rld")], GRID)
+    (fig,) = drawn
+    assert len(fig.axes) == 2 * len(report_figures.ISO_LEVELS)
+    for ax in fig.axes:
+        assert ax.get_position().width * fig.get_figwidth() * report_figures.DPI > 300  # px in the page
+        assert (ax.get_xlabel(), ax.get_ylabel(), ax.get_zlabel()) == ("x (µm)", "y (µm)", "z (µm)")
+        assert len(ax.collections) == 1  # the surface
+
+
+def test_the_residual_and_the_training_loss_have_their_own_axes(drawn):
+    history = pd.DataFrame({"instant": [0, 0, 0], "iteration": [0, 1, 2], "wall_s": [0.1, 0.2, 0.3]})
+    series = [report_figures.Series("sart", "#ff7f0e", history.assign(residual=[1.0, 0.1, 0.01])),
+              report_figures.Series("hash", "#d62728", history.assign(loss=[50.0, 5.0, 4.0]))]
+    report_figures.convergence(series, [])
+    (fig,) = drawn
+    labels = [ax.get_ylabel() for ax in fig.axes]
+    assert labels == [report_figures.DIAGNOSTICS["residual"]] * 2 + [report_figures.DIAGNOSTICS["loss"]] * 2
+    colours = [{to_hex(line.get_color()) for line in ax.get_lines()} for ax in fig.axes]
+    assert colours == [{"#ff7f0e"}] * 2 + [{"#d62728"}] * 2
+
+
+def velocity_table(u_um_s: float, beamlets=(0, 1)) -> pd.DataFrame:
+    z = np.linspace(-800.0, 800.0, 9)
+    return pd.DataFrame({"beamlet": np.repeat(beamlets, len(z)), "z_um": np.tile(z, len(beamlets)),
+                         "u_um_s": u_um_s * (1.0 + 0.1 * np.tile(np.cos(z / 500.0), len(beamlets))),
+                         "valid": True})
+
+
+def test_velocity_axes_take_a_sensible_unit_and_name_the_series_whose_slices_are_all_rejected(drawn):
+    fast = velocity_table(1.2e7)  # turbulent channel: about 12 m/s
+    rejected = fast.assign(valid=fast["beamlet"] == 0)  # every slice of beamlet 1 rejected
+    report_figures.velocity([report_figures.Series("rld", "#1f77b4", fast),
+                             report_figures.Series("sart", "#ff7f0e", rejected)], None, None, lambda z: z, "z (µm)")
+    fig = drawn[-1]
+    first, second = fig.axes[:2]
+    for ax in (first, second):
+        assert ax.get_ylabel() == "u (m/s)" and ax.yaxis.get_offset_text().get_text() == ""
+        assert all(10.0 <= float(t.get_text().replace("−", "-")) <= 15.0 for t in ax.get_yticklabels()
+                   if t.get_text() and ax.get_ylim()[0] <= t.get_position()[1] <= ax.get_ylim()[1])
+    notes = [t.get_text() for t in second.texts]
+    assert notes == ["every slice rejected:\nsart"] and not first.texts
+    report_figures.velocity([report_figures.Series("rld", "#1f77b4", velocity_table(400.0))], None, None,
+                            lambda z: z, "z (µm)")
+    assert drawn[-1].axes[0].get_ylabel() == "u (µm/s)"
+    assert report_figures.velocity_unit(2500.0) == (1e3, "mm/s") and report_figures.velocity_unit(0.0)[1] == "µm/s"
+
+
+# ------------------------------------------------------------------ sections from other modules
+def agreement_rows() -> pd.DataFrame:
+    """mart and sart against each other and the truth, at two instants: mart's worst SSIM against sart at t1,
+    its worst NRMSE at t0."""
+    rows = []
+    for method, reference, ssim, nrmse in (("mart", "sart", (0.95, 0.91), (0.20, 0.10)),
+                                           ("sart", "mart", (0.93, 0.94), (0.05, 0.06)),
+                                           ("mart", "truth", (0.97, 0.96), (0.03, 0.04)),
+                                           ("sart", "truth", (0.99, 0.98), (0.02, 0.01))):
+        rows += [{"dataset": "tiny", "instant": i, "method": method, "reference": reference, "ssim": ssim[i],
+                  "nrmse": nrmse[i]} for i in (0, 1)]
+    return pd.DataFrame(rows)
+
+
+def recovered_rows() -> pd.DataFrame:
+    """u(z) of mart, sart and the truth on two beamlets; two of mart's slices rejected with a wild u that must
+    not be drawn, and every slice of sart's beamlet 1 rejected."""
+    frames = []
+    for method, u in (("mart", 390.0), ("sart", 410.0), ("truth", 400.0)):
+        table = velocity_table(u).assign(dataset="tiny", method=method, pair=0, v_um_s=0.0)
+        if method == "mart":
+            table.loc[[2, 3], ["u_um_s", "valid"]] = [1e9, False]
+        if method == "sart":
+            table["valid"] = table["beamlet"] == 0
+        frames.append(table)
+    return pd.concat(frames, ignore_index=True)
+
+
+def one_point_sweep(root: Path) -> Path:
+    study = {"name": "views", "title": "Views", "rows": "views", "columns": None, "metric": "ssim", "instant": 0}
+    return write_sweep(root, "views", study, [("mart", {"views": "10"}, 0.7), ("sart", {"views": "10"}, 0.8)])
+
+
+def test_extra_sections_follow_the_leaderboard_in_order(tmp_path):
+    run_dir = one_point_sweep(tmp_path)
+    extra = [("Robustness <to noise>", "<p>photon counts <em>swept</em></p>"), ("Second", "<p>two</p>")]
+    text = write_report(run_dir, tmp_path / "x.html", extra_sections=extra).read_text()
+    assert sections(text)[:5] == ["leaderboard", "timequality", "extra", "extra", "study"]
+    first, second = re.findall(r'<section class="extra" id="([^"]+)"><h2>(.*?)</h2>(.*?)</section>', text)
+    assert first[1:] == ("Robustness &lt;to noise&gt;", "<p>photon counts <em>swept</em></p>")
+    assert second[1:] == ("Second", "<p>two</p>")
+    nav = text.split("<nav>", 1)[1].split("</nav>", 1)[0]
+    assert f'href="#{first[0]}">Robustness &lt;to noise&gt;</a>' in nav and f'href="#{second[0]}">Second</a>' in nav
+    assert "agreement" not in sections(text)  # no agreement.csv, no section
+
+
+def test_agreement_between_methods_comes_from_the_run_folder_files(tmp_path, drawn):
+    run_dir = one_point_sweep(tmp_path)
+    agreement_rows().to_csv(run_dir / "agreement.csv", index=False)
+    recovered_rows().to_csv(run_dir / "recovered_velocity.csv", index=False)
+    text = write_report(run_dir, tmp_path / "a.html").read_text()
+    assert sections(text)[:3] == ["leaderboard", "timequality", "agreement"]
+    body = section(text, "agreement")
+    ssim_table, nrmse_table = re.findall(r"<table>.*?</table>", body)
+    assert "<th>method \\ reference</th><th>truth</th><th>mart</th><th>sart</th>" in ssim_table
+    mart = next(r for r in re.findall(r"<tr>.*?</tr>", ssim_table) if "</span>mart</span>" in r)
+    assert re.findall(r"<td>(.*?)</td>", mart) == ['0.9600 <span class="tag">(t1)</span>', "–",
+                                                  '0.9100 <span class="tag">(t1)</span>']  # the worst instant
+    assert '0.2 <span class="tag">(t0)</span>' in nrmse_table and '0.04 <span class="tag">(t1)</span>' in nrmse_table
+    assert len(images(body)) == 1
+    (fig,) = [f for f in drawn if f.axes[0].get_ylabel().startswith("u (")]
+    colours = {to_hex(line.get_color()) for ax in fig.axes for line in ax.get_lines() if len(line.get_xdata())}
+    assert colours == {report_figures.method_colour("mart"), report_figures.method_colour("sart"),
+                       to_hex(report_figures.TRUTH_COLOUR)}
+    drawn_u = np.concatenate([line.get_ydata() for ax in fig.axes for line in ax.get_lines()])
+    assert drawn_u.max() < 500.0 and fig.axes[0].get_ylabel() == "u (µm/s)"  # rejected slices not drawn
+    assert [t.get_text() for t in fig.axes[1].texts] == ["every slice rejected:\nsart"]
+
+
+def test_an_agreement_file_without_its_columns_gets_a_note(tmp_path):
+    run_dir = one_point_sweep(tmp_path)
+    agreement_rows()[["dataset", "method"]].to_csv(run_dir / "agreement.csv", index=False)
+    text = write_report(run_dir, tmp_path / "b.html").read_text()
+    notes = re.findall(r'<p class="note">(.*?)</p>', section(text, "agreement"))
+    assert notes == ["agreement.csv has no column instant, reference, ssim, nrmse: it is left out."]
+
+
 # ------------------------------------------------------------------ finding runs, the command line
 def test_an_unknown_run_lists_the_runs_and_latest_is_the_newest(results):
     runs = list_runs(results)
@@ -482,11 +690,11 @@ def test_an_unknown_run_lists_the_runs_and_latest_is_the_newest(results):
 
 
 def test_the_command_line_writes_the_report(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("bench.report.REPORTS_ROOT", tmp_path / "reports")
+    monkeypatch.setattr("bench.report.REPORTS_ROOT", None)
     study = {"name": "views", "title": "Views", "rows": "views", "columns": None, "metric": "ssim", "instant": 0}
     run_dir = write_sweep(tmp_path / "results", "views", study, [("mart", {"views": "10"}, 0.7)])
     assert cli_report("latest", results_root=tmp_path / "results", out=None, progress=False) == 0
-    path = tmp_path / "reports" / run_dir.name / "index.html"
+    path = tmp_path / "results" / "reports" / run_dir.name / "index.html"
     size_kib = path.stat().st_size / 1024
     assert capsys.readouterr().out == f"report: {path} ({size_kib:.0f} KiB)\n"
     out = tmp_path / "elsewhere" / "x.html"
@@ -495,6 +703,36 @@ def test_the_command_line_writes_the_report(tmp_path, capsys, monkeypatch):
     assert cli.main(["report", "nope", "--results", str(tmp_path / "results")]) == 2
     err = capsys.readouterr().err
     assert "no run 'nope'" in err and run_dir.name in err and err.count("\n") == 1
+
+
+def test_reports_go_into_the_results_folder_that_holds_the_run(tmp_path, capsys, monkeypatch):
+    """``run --out DIR --report`` and ``report --results DIR`` write DIR/reports/<run-id>/index.html, never
+    ./reports; $FIMIC_BENCH_REPORTS (REPORTS_ROOT) replaces DIR/reports; a blocked path is one line, exit 2."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("bench.report.REPORTS_ROOT", None)
+    results = tmp_path / "elsewhere" / "results"
+    run_dir = one_point_sweep(results)
+    assert cli._then_report(0, run_dir, argparse.Namespace(report=True, out=results, quiet=True)) == 0
+    expected = results / "reports" / run_dir.name / "index.html"
+    assert capsys.readouterr().out.startswith(f"report: {expected} (") and expected.is_file()
+    assert not (tmp_path / "reports").exists()
+    expected.unlink()
+    assert cli.main(["report", "latest", "--results", str(results)]) == 0 and expected.is_file()
+    monkeypatch.setattr("bench.report.REPORTS_ROOT", tmp_path / "fixed")
+    assert report.default_report_path(run_dir) == tmp_path / "fixed" / run_dir.name / "index.html"
+    monkeypatch.setattr("bench.report.REPORTS_ROOT", None)
+    shutil.rmtree(results / "reports")
+    (results / "reports").write_text("")  # a file where the reports folder goes
+    capsys.readouterr()
+    assert cli.main(["report", "latest", "--results", str(results)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "report file" in err and "a file is in the way" in err
+    commands = cli.build_parser()._subparsers._group_actions[0].choices
+    for command, option, path in (("report", "--out", "RESULTS/reports/<run-id>/index.html"),
+                                  ("run", "--report", "OUT/reports/<run-id>/index.html"),
+                                  ("sweep", "--report", "OUT/reports/<run-id>/index.html")):
+        (action,) = [a for a in commands[command]._actions if option in a.option_strings]
+        assert path in action.help, command
 
 
 # ------------------------------------------------------------------ a real browser
