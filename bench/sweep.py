@@ -92,7 +92,13 @@ def study_table(study: Study, table: pd.DataFrame) -> pd.DataFrame:
     if not index:
         return ok[["method", study.metric]]
     table = ok.pivot_table(index=index, columns="method", values=[study.metric, "wall_s"], aggfunc="mean", sort=False)
-    return table.sort_index(level=0) if index[0] == "n_views" else table
+    return table.sort_index(key=lambda values: values.map(_swept_order))
+
+
+def _swept_order(value: Any) -> tuple[int, float, str]:
+    """Numbers in numeric order, then text in text order (swept values of one key are one or the other)."""
+    return (0, float(value), "") if isinstance(value, (int, float)) and not isinstance(value, bool) else \
+        (1, 0.0, str(value))
 
 
 def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:

@@ -213,3 +213,22 @@ def test_unreachable_ray_address_is_a_clear_error(tmp_path, capsys):
     assert "cannot reach a Ray cluster" in capsys.readouterr().err
     parts = list((tmp_path / "r").glob("*/parts/*.parquet"))
     assert parts == []
+
+
+def test_the_study_table_orders_swept_numbers_numerically(tmp_path):
+    path = tmp_path / "photons.toml"
+    path.write_text(textwrap.dedent('''
+        methods = ["rld"]
+        datasets = ["poiseuille"]
+        metric = "velocity_rms_pct"
+        rows = "poiseuille.photons_peak"
+        [grid]
+        "poiseuille.photons_peak" = [10.0, 100.0, 1000.0]
+    '''))
+    finished = [1000.0, 10.0, 100.0]  # the order jobs happened to finish in
+    table = pd.DataFrame({"status": "ok", "instant": 0, "method": "rld", "velocity_rms_pct": [1.0, 30.0, 9.0],
+                          "wall_s": 1.0,
+                          "study_labels": [json.dumps({"poiseuille.photons_peak": p}) for p in finished]})
+    result = sweep.study_table(load_study(path), table)
+    assert list(result.index) == [10.0, 100.0, 1000.0]
+    assert list(result[("velocity_rms_pct", "rld")]) == [30.0, 9.0, 1.0]
