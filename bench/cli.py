@@ -1,4 +1,4 @@
-"""Command line: ``python -m bench {geometry,datasets,list,run,sweep,report,reproduce}``.
+"""Command line: ``python -m bench {geometry,datasets,list,run,sweep,report,reproduce,timeit}``.
 
 Usage errors (:class:`bench.errors.BenchError`), unwritable outputs included, print one line and exit 2.
 """
@@ -103,6 +103,12 @@ def _reproduce(args: argparse.Namespace) -> int:
     return reproduce.cli_reproduce(args)
 
 
+def _timeit(args: argparse.Namespace) -> int:
+    from bench import timing
+
+    return timing.cli_timeit(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m bench",
@@ -198,6 +204,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=_reproduce)
+
+    p = sub.add_parser("timeit", help="time a method's iterations N times on a quick dataset: median, spread, load")
+    p.add_argument("method", help="method plug-in name, e.g. rld or hash")
+    p.add_argument("--dataset", default="poiseuille", help="dataset plug-in name (default poiseuille)")
+    p.add_argument("--repeat", type=int, default=5, help="timed reconstructions, after one warm-up (default 5)")
+    p.add_argument("--iterations", type=int, default=3, help="iterations per reconstruction (default 3)")
+    p.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
+    p.add_argument("--quiet", action="store_true", help="no progress display while the dataset is built")
+    p.set_defaults(func=_timeit)
     return parser
 
 

@@ -14,10 +14,13 @@ to 1 per voxel and view (less where the footprint leaves the EI). An image
 pixel is the sum of its weighted voxels over all slices (no Δz factor: the
 intensity scale of the reconstruction is the one of the images).
 
-The forward and adjoint are gathers compiled with numba (rows of the images,
-respectively rows of the volume, run in parallel), so no two threads write
-the same element. The adjoint uses the same weights, so it is the exact
-transpose. An optional Gaussian point-spread function (σ in EI px) blurs the
+The forward and adjoint are gathers compiled with numba, so no two threads
+write the same element: a forward task owns a block of image rows of every
+view and reads each slice once for all views; an adjoint task owns a tile of
+slices × volume rows, whose image rows stay in cache. Each output row takes
+its 4 taps in one pass (4 multiply-adds per pixel, the bound of this
+operator on a CPU; 2 × 318 M at 256³ and 19 views). The adjoint uses the same
+weights, so it is the exact transpose. An optional Gaussian point-spread function (σ in EI px) blurs the
 projections; it is symmetric (zero padding), so its adjoint is itself. A
 depth-dependent PSF, σ per view and slice (:func:`bench.optics.psf_sigma_px`),
 is applied in bands of slices whose σ varies by less than ``PSF_BAND_PX``:
@@ -44,86 +47,120 @@ from scipy.ndimage import gaussian_filter, gaussian_filter1d
 from bench.errors import BenchError, ParameterError
 from bench.geometry import FIMicGeometry
 from bench.problem import DEFAULT_BOUNDS_UM, EvalGrid
+from bench.resources import choose_threading_layer
+
+choose_threading_layer()  # before the first parallel kernel of the process
 
 # A shift this close to an integer (px) is that integer: exact shifts stay 1-tap.
 _SNAP_PX = 1e-9
-# Image rows per forward task: the rows a block reads from one slice stay contiguous.
+# Image rows of every view per forward task: 19 views × 16 rows of a 256 px EI is 311 KiB, held in L2
+# while every slice adds to it.
 _ROW_BLOCK = 16
+# Volume slices per adjoint task (× _ROW_BLOCK rows): the image rows they read overlap, so stay in cache.
+_SLICE_BLOCK = 8
 # Largest spread of a depth-dependent PSF's σ (px) within one band of slices blurred alike.
 PSF_BAND_PX = 0.2
+# Multiply-adds may fuse (one rounding): the forward and the adjoint use the same weights either way.
+_FASTMATH = {"contract"}
 
 
-@njit(inline="always", cache=True)
-def _axpy(dst, dst_start, src, src_start, count, weight):  # pragma: no cover - compiled
-    """dst[dst_start + t] += weight·src[src_start + t] for t < count.
+@njit(inline="always", fastmath=_FASTMATH, cache=True)
+def _bilinear_row(dst, d0, count, src, a0, b0, s, n, pa0, pa1, pb0, pb1):  # pragma: no cover - compiled
+    """dst[d0 + u] += pa0·A[u+s] + pa1·A[u+s+1] + pb0·B[u+s] + pb1·B[u+s+1] for 0 ≤ u < count.
 
-    Unsigned indices spare numba's negative-index wraparound, which would
-    keep LLVM from vectorising the loop (5× slower).
+    A = src[a0 : a0 + n] and B = src[b0 : b0 + n] are two rows (zero outside
+    0 … n − 1). The interior runs on unsigned indices, which spares numba's
+    negative-index wraparound and lets LLVM vectorise the loop; the two edge
+    pixels, where one tap falls off the row, follow.
     """
-    d = uint64(dst_start)
-    s = uint64(src_start)
-    for t in range(uint64(count)):
-        dst[d + t] += weight * src[s + t]
+    lo = max(0, -s)
+    hi = min(count, n - 1 - s)
+    if hi > lo:
+        d = uint64(d0 + lo)
+        ia = uint64(a0 + lo + s)
+        ib = uint64(b0 + lo + s)
+        ia1 = ia + uint64(1)
+        ib1 = ib + uint64(1)
+        for t in range(uint64(hi - lo)):
+            dst[d + t] += pa0 * src[ia + t] + pa1 * src[ia1 + t] + pb0 * src[ib + t] + pb1 * src[ib1 + t]
+    u = -s - 1
+    if 0 <= u < count:
+        dst[d0 + u] += pa1 * src[a0] + pb1 * src[b0]
+    u = n - 1 - s
+    if 0 <= u < count:
+        dst[d0 + u] += pa0 * src[a0 + n - 1] + pb0 * src[b0 + n - 1]
 
 
-@njit(parallel=True, fastmath=False, cache=True)
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _forward_kernel(volume, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cover - compiled
     """out[n, v, u] = Σ_k Σ_taps w · volume[k, v − iv − ty, u − iu − tx].
 
-    Parallel over blocks of ``_ROW_BLOCK`` image rows of one view (each block
-    owns its rows); within a block the slices are the outer loop, so every
-    slice is read as a few contiguous rows.
+    Parallel over blocks of ``_ROW_BLOCK`` image rows of all views (each task
+    owns its rows of every view). A task reads slice k once for all views:
+    the views' windows of that slice overlap and stay in cache, while the
+    block's rows of every view stay in L2 over all slices.
     """
     n_views, h, w = out.shape
     nz, ny, nx = volume.shape
+    vol = volume.reshape(-1)
+    img = out.reshape(-1)
+    zero = out.dtype.type(0)
     n_blocks = (h + _ROW_BLOCK - 1) // _ROW_BLOCK
-    for p in prange(n_views * n_blocks):
-        n = p // n_blocks
-        v0 = (p - n * n_blocks) * _ROW_BLOCK
+    for p in prange(n_blocks):
+        v0 = p * _ROW_BLOCK
         v1 = min(h, v0 + _ROW_BLOCK)
-        out[n, v0:v1] = 0
+        for n in range(n_views):
+            img[(n * h + v0) * w : (n * h + v1) * w] = 0
         for k in range(nz):
-            ju = iu[n, k]
-            for v in range(v0, v1):
-                row = out[n, v]
-                for ty in range(2):
-                    j = v - iv[n, k] - ty
-                    wy = wv0[n, k] if ty == 0 else wv1[n, k]
-                    if j < 0 or j >= ny or wy == 0:
-                        continue
-                    src = volume[k, j]
-                    for tx in range(2):
-                        weight = wy * (wu0[n, k] if tx == 0 else wu1[n, k])
-                        lo = max(0, ju + tx)
-                        hi = min(w, nx + ju + tx)
-                        if weight != 0 and hi > lo:
-                            _axpy(row, lo, src, lo - ju - tx, hi - lo, weight)
+            for n in range(n_views):
+                ju, jv = iu[n, k], iv[n, k]
+                for v in range(max(v0, jv), min(v1, ny + jv + 1)):
+                    j = k * ny + v - jv  # tap ty = 0 reads row j, ty = 1 row j − 1
+                    if v - jv == ny:
+                        ra, rb, wa, wb = j - 1, j - 1, wv1[n, k], zero
+                    elif v == jv:
+                        ra, rb, wa, wb = j, j, zero, wv0[n, k]
+                    else:
+                        ra, rb, wa, wb = j - 1, j, wv1[n, k], wv0[n, k]
+                    _bilinear_row(img, (n * h + v) * w, w, vol, ra * nx, rb * nx, -ju - 1, nx,
+                                  wa * wu1[n, k], wa * wu0[n, k], wb * wu1[n, k], wb * wu0[n, k])
 
 
-@njit(parallel=True, fastmath=False, cache=True)
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _adjoint_kernel(images, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cover - compiled
-    """out[k, j, i] = Σ_n Σ_taps w · images[n, j + iv + ty, i + iu + tx] (parallel over volume rows)."""
+    """out[k, j, i] = Σ_n Σ_taps w · images[n, j + iv + ty, i + iu + tx].
+
+    Parallel over tiles of ``_SLICE_BLOCK`` slices × ``_ROW_BLOCK`` rows (each
+    task owns its rows); the image rows a tile reads shift by a fraction of a
+    pixel per slice, so they stay in cache for all its rows.
+    """
     n_views, h, w = images.shape
     nz, ny, nx = out.shape
-    for p in prange(nz * ny):
-        k = p // ny
-        j = p - k * ny
-        row = out[k, j]
-        row[:] = 0
-        for n in range(n_views):
-            ju = iu[n, k]
-            for ty in range(2):
-                v = j + iv[n, k] + ty
-                wy = wv0[n, k] if ty == 0 else wv1[n, k]
-                if v < 0 or v >= h or wy == 0:
-                    continue
-                src = images[n, v]
-                for tx in range(2):
-                    weight = wy * (wu0[n, k] if tx == 0 else wu1[n, k])
-                    lo = max(0, -ju - tx)
-                    hi = min(nx, w - ju - tx)
-                    if weight != 0 and hi > lo:
-                        _axpy(row, lo, src, lo + ju + tx, hi - lo, weight)
+    img = images.reshape(-1)
+    vol = out.reshape(-1)
+    zero = out.dtype.type(0)
+    k_blocks = (nz + _SLICE_BLOCK - 1) // _SLICE_BLOCK
+    j_blocks = (ny + _ROW_BLOCK - 1) // _ROW_BLOCK
+    for p in prange(k_blocks * j_blocks):
+        kb = p // j_blocks
+        k0, j0 = kb * _SLICE_BLOCK, (p - kb * j_blocks) * _ROW_BLOCK
+        for k in range(k0, min(nz, k0 + _SLICE_BLOCK)):
+            for j in range(j0, min(ny, j0 + _ROW_BLOCK)):
+                d0 = (k * ny + j) * nx
+                vol[d0 : d0 + nx] = 0
+                for n in range(n_views):
+                    v = j + iv[n, k]  # tap ty = 0 reads image row v, ty = 1 row v + 1
+                    if v < -1 or v >= h:
+                        continue
+                    r = n * h + v
+                    if v == -1:
+                        ra, rb, wa, wb = r + 1, r + 1, zero, wv1[n, k]
+                    elif v == h - 1:
+                        ra, rb, wa, wb = r, r, wv0[n, k], zero
+                    else:
+                        ra, rb, wa, wb = r, r + 1, wv0[n, k], wv1[n, k]
+                    _bilinear_row(vol, d0, nx, img, ra * w, rb * w, iu[n, k], w,
+                                  wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
 
 
 def _float_array(a: np.ndarray) -> np.ndarray:

@@ -1,4 +1,8 @@
-"""What a job cost and where it ran: wall and CPU time, peak memory, threads, machine, git commit."""
+"""What a job cost and where it ran: wall and CPU time, peak memory, threads, threading layer, load, machine, git commit.
+
+Importing this module chooses numba's threading layer (:func:`choose_threading_layer`),
+so every entry point that measures jobs has it set before the first parallel kernel.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +19,43 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 _STATUS = Path("/proc/self/status")
 _CLEAR_REFS = Path("/proc/self/clear_refs")
+# numba's threading layer unless NUMBA_THREADING_LAYER names one (docs/benchmarking.md, "Threading layer").
+THREADING_LAYER = "workqueue"
+
+
+def choose_threading_layer() -> str:
+    """Set numba's threading layer to ``THREADING_LAYER`` unless the environment chose one; returns the setting.
+
+    The GNU OpenMP layer numba picks by default spin-waits between kernels,
+    which on a machine shared with other work makes each call wait for its
+    slowest thread; the workqueue layer sleeps instead. It takes effect at
+    the first parallel kernel, so it must run before that; it is not
+    thread-safe (no parallel kernel runs from two Python threads here).
+    """
+    import numba
+
+    if not os.environ.get("NUMBA_THREADING_LAYER"):
+        numba.config.THREADING_LAYER = THREADING_LAYER
+    return numba.config.THREADING_LAYER
+
+
+def threading_layer() -> str:
+    """The numba threading layer in use; ``none`` before this process ran a parallel kernel."""
+    numba = sys.modules.get("numba")
+    if numba is None:
+        return "none"
+    try:
+        return numba.threading_layer()
+    except ValueError:  # not launched yet
+        return "none"
+
+
+def load_average() -> float:
+    """The 1-minute load average of the machine (runnable processes; NaN where the OS does not say)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float("nan")
 
 
 def _reset_peak_rss() -> bool:
@@ -68,7 +109,10 @@ class ResourceMeter:
     Attributes after the block: ``wall_s``, ``cpu_s`` (process CPU time of all
     threads), ``peak_mem_mb`` (peak resident memory during the block where the
     kernel allows a reset, else since process start), ``peak_gpu_mem_mb``
-    (torch's peak allocation on a CUDA device, NaN otherwise) and ``threads``.
+    (torch's peak allocation on a CUDA device, NaN otherwise), ``threads``,
+    ``threading_layer`` (numba's, ``none`` when no parallel kernel ran) and
+    ``load_before`` / ``load_after`` (1-minute load average at entry and exit;
+    above the core count, the timings are doubtful).
     """
 
     device: str = "cpu"
@@ -77,9 +121,13 @@ class ResourceMeter:
     peak_mem_mb: float = float("nan")
     peak_gpu_mem_mb: float = float("nan")
     threads: int = 0
+    threading_layer: str = "none"
+    load_before: float = float("nan")
+    load_after: float = float("nan")
     _start: tuple[float, float] = field(default=(0.0, 0.0), repr=False)
 
     def __enter__(self) -> "ResourceMeter":
+        self.load_before = load_average()
         _reset_peak_rss()
         torch = _cuda(self.device)
         if torch is not None:
@@ -97,6 +145,8 @@ class ResourceMeter:
         self.cpu_s = time.process_time() - cpu
         self.peak_mem_mb = _peak_rss_mb()
         self.threads = compute_threads()
+        self.threading_layer = threading_layer()
+        self.load_after = load_average()
 
 
 def _cpu_model() -> str:
@@ -138,3 +188,6 @@ def git_commit() -> str:
         return "unknown"
     changes = _git("status", "--porcelain")
     return f"{commit}-dirty" if changes else commit
+
+
+choose_threading_layer()

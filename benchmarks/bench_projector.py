@@ -29,3 +29,24 @@ class ShiftAddProjection:
 
     def time_adjoint(self, binning: int) -> None:
         self.projector.adjoint(self.images)
+
+
+class CubeProjection:
+    """A random volume of n³ voxels into 19 EIs of n² px (``projector_timing.py``'s 128³ and 256³ rows)."""
+
+    params = [128, 256]
+    param_names = ["n"]
+
+    def setup(self, n: int) -> None:
+        from benchmarks.projector_timing import resampled_geometry
+
+        self.projector = ShiftAddProjector(resampled_geometry(n), n)
+        rng = np.random.default_rng(0)
+        self.volume = rng.random(self.projector.shape, dtype=np.float32)
+        self.images = self.projector.forward(self.volume)
+        self.out = np.empty(self.projector.shape, dtype=np.float32)
+        self.time_forward_adjoint(n)  # loads the compiled kernels
+
+    def time_forward_adjoint(self, n: int) -> None:
+        self.projector.forward(self.volume)
+        self.projector.adjoint(self.images, out=self.out)

@@ -9,7 +9,8 @@ import torch
 
 from bench.errors import BenchError, ParameterError
 from bench.geometry import FIMicGeometry
-from bench.projector import ShiftAddProjector, recon_grid
+from bench.projector import (_ROW_BLOCK, _SLICE_BLOCK, ShiftAddProjector, _adjoint_kernel, _forward_kernel,
+                             recon_grid)
 
 BASE = FIMicGeometry.default()
 # (geometry, nz, bounds): binned 8 and 4, view subsets, an off-centre box.
@@ -192,3 +193,56 @@ def test_bad_input_is_refused():
         p.forward_view(np.zeros(p.shape, np.float32), p.n_views)
     with pytest.raises(BenchError, match="psf"):
         ShiftAddProjector(geometry, 5, psf_sigma_px=1.0).system_matrix()
+
+
+def _reference_forward(volume, iu, wu0, wu1, iv, wv0, wv1, image_shape):
+    """out[n, v, u] = Σ_k Σ_taps w · volume[k, v − iv − ty, u − iu − tx], one tap and slice at a time (numpy)."""
+    out = np.zeros(image_shape)
+    nz, ny, nx = volume.shape
+    _, h, w = image_shape
+    for n in range(image_shape[0]):
+        for k in range(nz):
+            for ty, wy in enumerate((wv0[n, k], wv1[n, k])):
+                for tx, wx in enumerate((wu0[n, k], wu1[n, k])):
+                    dv, du = iv[n, k] + ty, iu[n, k] + tx  # image position of voxel (0, 0) for this tap
+                    v0, v1, u0, u1 = max(0, dv), min(h, ny + dv), max(0, du), min(w, nx + du)
+                    if v1 > v0 and u1 > u0:
+                        out[n, v0:v1, u0:u1] += wy * wx * volume[k, v0 - dv : v1 - dv, u0 - du : u1 - du]
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_blocked_kernels_match_a_tap_by_tap_reference(dtype):
+    """Sizes that are no multiple of the row and slice blocks, shifts that leave the EI on every side,
+    integer shifts (a zero tap) and a volume larger than the EIs: the kernels equal the reference and
+    the adjoint is its transpose."""
+    rng = np.random.default_rng(4)
+    n_views, nz, ny, nx, h, w = 5, 2 * _SLICE_BLOCK + 3, _ROW_BLOCK + 7, 41, 2 * _ROW_BLOCK + 5, 29
+    iu = rng.integers(-45, 35, (n_views, nz))
+    iv = rng.integers(-30, 45, (n_views, nz))
+    fu, fv = rng.random((2, n_views, nz))
+    fu[0] = 0  # view 0: integer shifts along u
+    fv[1, ::2] = 0
+    iu[2], iv[2] = -nx, -ny  # view 2 sees only the last voxel of each slice, in pixel (0, 0)
+    fu, fv = fu.astype(dtype), fv.astype(dtype)
+    taps = (iu, 1 - fu, fu, iv, 1 - fv, fv)
+    volume = rng.random((nz, ny, nx)).astype(dtype)
+    images = rng.random((n_views, h, w)).astype(dtype)
+    forward = np.full((n_views, h, w), np.nan, dtype)
+    adjoint = np.full((nz, ny, nx), np.nan, dtype)
+    _forward_kernel(volume, *taps, forward)
+    _adjoint_kernel(images, *taps, adjoint)
+    tolerance = 1e-5 if dtype == np.float32 else 1e-12
+    expected = _reference_forward(volume.astype(np.float64), *taps, forward.shape)
+    np.testing.assert_allclose(forward, expected, rtol=tolerance, atol=tolerance)
+    assert np.count_nonzero(expected[2]) == 1 and expected[2, 0, 0] > 0
+    # The adjoint: ⟨A x, y⟩ = ⟨x, Aᵀ y⟩, and a few voxels of Aᵀ y as ⟨A e_kji, y⟩ of the reference.
+    lhs = np.vdot(expected, images.astype(np.float64))
+    assert abs(lhs - np.vdot(volume.astype(np.float64), adjoint.astype(np.float64))) <= tolerance * abs(lhs)
+    unit = np.zeros((nz, ny, nx))
+    for k, j, i in [(0, 0, 0), (nz - 1, ny - 1, nx - 1), (_SLICE_BLOCK, _ROW_BLOCK, 20), (5, 3, nx - 1)]:
+        unit[k, j, i] = 1.0
+        column = _reference_forward(unit, *taps, forward.shape)
+        unit[k, j, i] = 0.0
+        assert adjoint[k, j, i] == pytest.approx(np.vdot(column, images.astype(np.float64)), rel=tolerance,
+                                                 abs=tolerance)
