@@ -53,9 +53,10 @@ def poiseuille_case(binning: int = 8, grid: int = 32) -> tuple[Problem, Truth]:
         times_s=np.asarray(case.times_s, dtype=np.float64),
         eval_grid=eval_grid,
     )
-    t0, t1 = (float(t) for t in case.times_s[:2])
+    times = [float(t) for t in case.times_s]
 
-    def displacement(points_um: np.ndarray) -> np.ndarray:
-        return advect(case.flow, points_um, t0, t1, max_step_s=case.max_step_s) - points_um
+    def flow_map(points_um: np.ndarray, i: int, j: int) -> np.ndarray:
+        """Positions at instant j (µm) of the points at instant i."""
+        return advect(case.flow, points_um, times[i], times[j], max_step_s=case.max_step_s)
 
-    return problem, Truth(np.stack(truth).astype(np.float32), beamlets.beamlets, displacement, beamlets.z_range_um)
+    return problem, Truth(np.stack(truth).astype(np.float32), beamlets.beamlets, flow_map, beamlets.z_range_um)
