@@ -210,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", default="poiseuille", help="dataset plug-in name (default poiseuille)")
     p.add_argument("--repeat", type=int, default=5, help="timed reconstructions, after one warm-up (default 5)")
     p.add_argument("--iterations", type=int, default=3, help="iterations per reconstruction (default 3)")
+    p.add_argument("--imaging", default=COMMAND_LINE_PRESET, help=IMAGING_HELP)
     p.add_argument("--profile", choices=("quick", "paper"), default="quick")
     p.add_argument("--data", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
     p.add_argument("--quiet", action="store_true", help="no progress display while the dataset is built")

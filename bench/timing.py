@@ -125,18 +125,20 @@ def time_method(cls: type[Method], params: Any, problem: Problem, *, repeat: int
 def cli_timeit(args: argparse.Namespace) -> int:
     """``python -m bench timeit``: check the request, load the quick dataset, time, print."""
     from bench.dataset_store import ensure_dataset, load_problem
+    from bench.presets import with_preset
     from bench.registry import default_registry
     from bench.runner import PROBLEM_PROFILES
 
     check_counts(args.repeat, args.iterations)
     registry = default_registry()
     cls = registry.get("methods", args.method)
-    registry.get("datasets", args.dataset)
+    overrides = with_preset(registry.get("datasets", args.dataset), {}, args.imaging)
     params, iterations, per = method_params(cls, args.profile, args.iterations)
     binning = PROBLEM_PROFILES[args.profile]["binning"]
-    path = ensure_dataset(args.dataset, root=Path(args.data), profile=args.profile, progress=not args.quiet)
+    path = ensure_dataset(args.dataset, root=Path(args.data), overrides=overrides, profile=args.profile,
+                          progress=not args.quiet)
     problem = load_problem(path, binning=binning)
     timing = time_method(cls, params, problem, repeat=args.repeat, iterations=iterations, per=per)
-    print(timing.text(f"{args.dataset} ({args.profile} profile, binning {binning}, {problem.n_instants} instants, "
-                      f"{len(problem.geometry.view_numbers)} views)"))
+    print(timing.text(f"{args.dataset} ({args.profile} profile, {overrides.get('preset', 'default')} imaging, "
+                      f"binning {binning}, {problem.n_instants} instants, {len(problem.geometry.view_numbers)} views)"))
     return 0

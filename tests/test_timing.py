@@ -31,6 +31,7 @@ def _problem() -> Problem:
     ["timeit", "rld", "--iterations", "-1"],
     ["timeit", "no_such_method"],
     ["timeit", "rld", "--dataset", "no_such_dataset"],
+    ["timeit", "rld", "--imaging", "no_such_preset"],
 ])
 def test_bad_requests_print_one_line_and_exit_2(argv, capsys, tmp_path):
     assert main([*argv, "--data", str(tmp_path)]) == 2
