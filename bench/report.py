@@ -9,6 +9,7 @@ parameter and error text escaped. The page opens with
   headline columns, the best real method per column highlighted, the trivial
   baselines as the floor, a real method worse than the floor flagged;
 * beside it wall time against the velocity error and the beamlet-mask NRMSE;
+* the timings of a job that ran on a busy machine (load average above its cores) marked doubtful;
 
 then, when the run folder holds them (``agreement.csv``,
 ``recovered_velocity.csv``), the agreement between methods, as for a
@@ -19,7 +20,8 @@ truth beside each job, one colour scale per figure), x-profiles through the cent
 FWHM and isosurfaces at 0.5, 0.65 and 0.8 of the normalised intensity; the
 convergence (the method's loss or residual and the engine's scores of its
 iterates) against iteration and wall time, and the velocity profiles with
-the velocity metrics; for a sweep the study table and plots; failed jobs,
+the velocity metrics; for a sweep the study table and plots, with every headline column against each
+swept key; failed jobs,
 metric warnings and the run's metadata. A section whose data are missing (no
 ground truth, no artifact) is replaced by a note saying why.
 
@@ -72,7 +74,10 @@ TRUTH_METHOD = "truth"  # the method (and reference) name of the ground truth in
 SLICE_Z_UM = 0.0  # XY slice depth
 SLICE_Y_UM = 250.0  # XZ slice position: through the upper row of beamlets
 MAX_FIGURE_JOBS = 8  # volume, profile, convergence and velocity figures: at most this many jobs (the best)
-META_COLUMNS = ("profile", "views", "binning", "normalisation", "device", "threads", "machine", "git_commit")
+META_COLUMNS = ("profile", "views", "binning", "normalisation", "device", "threads", "threading_layer", "machine",
+                "git_commit")
+LOAD_COLUMNS = ("load_before", "load_after")  # 1-minute load average at a job's start and end (bench.resources)
+CORES = re.compile(r"\b(\d+) CPUs\b")  # the core count in a row's machine description (bench.resources.machine)
 TRUTH_PREFIX = "truth_"  # a declared column truth_<name> is <name> computed on the ground truth: a table row
 SCOPE_ORDER = ("instant", "pair", "job")  # leaderboard columns: quality per instant, per pair, then cost
 
@@ -142,6 +147,23 @@ class JobView:
     def baseline(self) -> bool:
         """A trivial baseline method (``Method.baseline``): the floor, never the best."""
         return "baseline" in self.rows and bool(self.rows["baseline"].iloc[0])
+
+    @property
+    def load(self) -> float:
+        """The larger 1-minute load average of the machine before and after the job; NaN when not recorded."""
+        return max((float(v) for c in LOAD_COLUMNS if _finite(v := self.value(c))), default=math.nan)
+
+    @property
+    def cores(self) -> int:
+        """The core count of the job's ``machine`` text, else of the machine writing the report."""
+        found = CORES.search(str(self.value("machine")))
+        return int(found.group(1)) if found else os.cpu_count() or 1
+
+    @property
+    def busy(self) -> str:
+        """``machine busy: load L on N cores`` when :attr:`load` exceeds :attr:`cores` (the job's timings are
+        doubtful), else ""."""
+        return f"machine busy: load {self.load:.1f} on {self.cores} cores" if self.load > self.cores else ""
 
     @property
     def warnings(self) -> list[str]:
@@ -311,7 +333,8 @@ th,td{border:1px solid #ccd;padding:.25em .55em;text-align:right;vertical-align:
 th{background:#eef;text-align:center}td.text,th.text{text-align:left}
 td.best{font-weight:bold;background:#e3f5e1}tr.truth td{color:#555;font-style:italic}
 tr.failed td{color:#a00}tr.baseline td{background:#f3f3f5;color:#555}
-td.floor{background:#fde0dc}.flag{color:#b00;font-weight:bold;margin-left:.25em}
+td.floor{background:#fde0dc}td.busy{color:#777;font-style:italic;white-space:nowrap}
+.flag{color:#b00;font-weight:bold;margin-left:.25em}
 .tag{font-size:.8em;color:#666;margin-left:.3em}
 .note{background:#fff8e0;border-left:4px solid #e0b000;padding:.4em .8em;margin:.6em 0}
 img{max-width:100%;height:auto;display:block;margin:.4em 0}
@@ -405,6 +428,21 @@ def _best_index(values: Sequence[Any], column: Column, eligible: Sequence[bool] 
         return set()
     top = max(scores)[0] if column.better == "higher" else min(scores)[0]
     return {i for v, i in scores if v == top}
+
+
+def _timing(column: Column) -> bool:
+    """A timing a busy machine makes doubtful: a per-job column in seconds with a better direction (wall and
+    CPU time, the times to quality; not the uncharged scoring time)."""
+    return column.scope == "job" and column.unit == "s" and column.better != "none"
+
+
+def _value_cell(job: JobView, column: Column, text: str, classes: Sequence[str]) -> Cell:
+    """The cell of ``job``'s value ``text`` (HTML) of ``column``: a timing of a job on a busy machine is
+    prefixed ≈, grey and italic, the load in its tooltip."""
+    busy = job.busy if _timing(column) else ""
+    if busy:
+        return Cell(f'<span title="{_e(busy)}">≈ {text}</span>', (*classes, "busy"))
+    return Cell(text, tuple(classes))
 
 
 def _section(kind: str, anchor: str, title: str, body: str, level: int = 3) -> str:
@@ -586,7 +624,7 @@ class Report:
                 if column.name in flagged:
                     classes.append("floor")
                     text += '<span class="flag" title="not better than the best baseline">!</span>'
-                cells.append(Cell(text, tuple(classes)))
+                cells.append(_value_cell(by_label[(dataset, label)], column, text, classes))
             rows.append(("baseline" if row["baseline"] else "", cells))
         parts = [_table(["dataset", "method", *(c.heading for c in shown)], rows) if rows else
                  _note("No job succeeded: the leaderboard is empty.")]
@@ -603,6 +641,12 @@ class Report:
         if n_failed or n_warnings:
             parts.append(f'<p>{n_failed} job(s) failed and are not ranked (<a href="#failed">failed jobs</a>); '
                          f'{n_warnings} metric warning(s) (<a href="#warnings">metric warnings</a>).</p>')
+        busy = [j for j in self.jobs if j.busy]
+        if busy:
+            parts.append(_note(
+                f"{len(busy)} of {len(self.jobs)} job(s) ran on a busy machine (1-minute load average before or after "
+                f"the job above its core count, up to {max(j.load for j in busy):.1f}): their timings, marked ≈ in "
+                "grey italics (the load in the tooltip), are doubtful."))
         parts.append(self._time_quality(records, board, by_label))
         return _section("leaderboard", anchor, title, "".join(parts), 2)
 
@@ -648,7 +692,8 @@ class Report:
         for k, job in enumerate(jobs):
             status = "ok" if job.ok else '<a href="#failed">failed</a>'
             cells = [Cell(_swatch(job), ("text",)), Cell(status, ("text",))]
-            cells += [Cell(_e(c.text(values[c.name][k])), ("best",) if k in best[c.name] else ()) for c in shown]
+            cells += [_value_cell(job, c, _e(c.text(values[c.name][k])), ("best",) if k in best[c.name] else ())
+                      for c in shown]
             rows.append(("failed" if not job.ok else "baseline" if job.baseline else "", cells))
         return _table(["job", "status", *(c.heading for c in shown)], rows)
 
@@ -935,14 +980,19 @@ class Report:
         return f'<section class="study" id="{anchor}"><h2>{_e(title)}</h2>{"".join(parts)}</section>'
 
     def _study_tables(self, jobs: list[JobView], study: dict[str, Any], column: Column, instant: int) -> str:
-        """A 2-D table and heat map per method (rows × columns given), else a table and plot per swept key."""
+        """A 2-D table and heat map per method (rows × columns given), else per swept key a table and plot of
+        the study metric and the headline columns against the key (:meth:`_study_headlines`)."""
         ok = [j for j in jobs if j.ok]
+
+        def at_instant(job: JobView) -> float:
+            return float(job.value(column.name, instant))
+
         rows_key, columns_key = study.get("rows"), study.get("columns")
         parts = []
         if rows_key and columns_key and any(rows_key in j.labels and columns_key in j.labels for j in ok):
             for method in dict.fromkeys(j.method for j in ok):
                 points = [j for j in ok if j.method == method and rows_key in j.labels and columns_key in j.labels]
-                grid = self._pivot(points, rows_key, columns_key, column.name, instant)
+                grid = self._pivot(points, rows_key, columns_key, at_instant)
                 parts.append(f"<h4>{_e(method)}: {_e(column.label)} over {_e(rows_key)} × {_e(columns_key)}</h4>")
                 parts.append(self._pivot_html(grid, rows_key, column))
                 parts.append(_image(figures.study_heatmap(grid, rows=rows_key, columns=columns_key,
@@ -954,7 +1004,7 @@ class Report:
             points = [j for j in ok if key in j.labels]
             if not points:
                 continue
-            table = self._pivot(points, key, None, column.name, instant)
+            table = self._pivot(points, key, None, at_instant)
             parts.append(f"<h4>{_e(column.label)} against {_e(key)}</h4>")
             parts.append(self._pivot_html(table, key, column))
             counts = [_view_count(v) for v in table.index] if key == "views" else []
@@ -962,17 +1012,45 @@ class Report:
             image = figures.study_lines(table, colours, key=key, metric=column.heading, positions=positions,
                                         x_label="number of views" if positions is not None else None)
             parts.append(_image(image, f"{column.label} vs {key}"))
+            parts.append(self._study_headlines(points, key, positions))
         if not parts:
             parts.append(_note("No successful study point: the study table is empty."))
         return "".join(parts)
 
+    @cached_property
+    def job_headlines(self) -> pd.DataFrame:
+        """The headline columns of each successful job, indexed by job key, as the leaderboard takes them
+        (per-instant columns at the job's worst instant)."""
+        board = leaderboard.build(self.table.assign(method=self.table["job_key"]), self.columns)
+        return board.frame.set_index("method")[[c.name for c in board.columns]]
+
+    def _study_headlines(self, points: list[JobView], key: str, positions: list[int] | None) -> str:
+        """Small multiples of every headline column with a value against ``key``, one line per method (the
+        mean over the jobs that share a value of ``key``); "" when there is none."""
+        frame = self.job_headlines
+        panels = []
+        for name in sorted(frame.columns, key=lambda n: SCOPE_ORDER.index(self.declared(n).scope)):
+            table = self._pivot(points, key, None, lambda j: frame.at[j.key, name] if j.key in frame.index
+                                else math.nan)
+            if np.isfinite(table.to_numpy(dtype=float)).any():
+                panels.append((self.declared(name), table))
+        if not panels:
+            return ""
+        baselines = {j.method for j in points if j.baseline}
+        image = figures.study_panels(panels, baselines, key=key, positions=positions,
+                                     x_label="number of views" if positions is not None else None)
+        caption = ("<p>Every headline column against the swept value: one line per method in its colour, baselines "
+                   "dashed; per-instant columns at the job's worst instant, as in the leaderboard; a job without "
+                   "a finite value (a quality never reached) has no point.</p>")
+        return f"<h4>Headline columns against {_e(key)}</h4>" + _image(image, f"headline columns vs {key}") + caption
+
     @staticmethod
-    def _pivot(points: list[JobView], rows_key: str, columns_key: str | None, metric: str, instant: int
+    def _pivot(points: list[JobView], rows_key: str, columns_key: str | None, value: Callable[[JobView], float]
                ) -> pd.DataFrame:
-        """``metric`` at ``instant`` with the ``rows_key`` values as index and the ``columns_key`` values
-        (or the methods) as columns, both in the swept values' natural order."""
+        """``value`` of each job with the ``rows_key`` values as index and the ``columns_key`` values (or the
+        methods) as columns, both in the swept values' natural order (the mean where jobs share a cell)."""
         records = [{"row": j.labels[rows_key], "column": j.labels[columns_key] if columns_key else j.method,
-                    "value": float(j.value(metric, instant))} for j in points]
+                    "value": float(value(j))} for j in points]
         frame = pd.DataFrame(records)
         order_rows = sorted(dict.fromkeys(frame["row"]), key=_value_order(rows_key))
         order_columns = sorted(dict.fromkeys(frame["column"]), key=_value_order(columns_key or "method"))

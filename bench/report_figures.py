@@ -16,7 +16,7 @@ import io
 import math
 import textwrap
 from dataclasses import dataclass
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Collection, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -446,34 +446,98 @@ def velocity(series: Sequence[Series], truth_volume: pd.DataFrame | None, analyt
     return png(fig)
 
 
-def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, metric: str,
-                positions: Sequence[float] | None = None, x_label: str | None = None) -> bytes:
-    """``metric`` against the swept ``key``: one line per column of ``table`` (index: the key's values).
+DECADES = 100.0
+"""A study axis whose positive values span at least this factor (two decades) is logarithmic, base 10."""
 
-    ``positions`` (one number per index value, e.g. the number of views of a
-    view subset) and ``x_label`` replace the index and the key on the x axis.
-    A numeric abscissa is drawn to scale (log₂ when it spans more than a
-    factor 16), any other as evenly spaced categories in the table's order.
-    """
-    fig = Figure(figsize=(6.0, 3.6))
-    ax = fig.subplots()
-    values = list(table.index) if positions is None else list(positions)
+
+def _swept_x(values: Sequence, positions: Sequence[float] | None) -> tuple[np.ndarray, bool]:
+    """The abscissa of a swept key's values (or their ``positions``) and whether it is numeric: numbers as
+    they are, anything else as evenly spaced categories."""
+    values = list(values) if positions is None else list(positions)
     numeric = all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in values)
-    x = np.asarray(values, dtype=float) if numeric else np.arange(len(values))
-    for name in table.columns:
-        ax.plot(x, table[name].to_numpy(dtype=float), "o-", color=colours.get(name), label=str(name))
-    if numeric and x.min() > 0 and x.max() / x.min() > 16:
+    return (np.asarray(values, dtype=float) if numeric else np.arange(len(values), dtype=float)), numeric
+
+
+def _swept_axis(ax, x: np.ndarray, numeric: bool, labels: Sequence, positions: Sequence[float] | None) -> None:
+    """Scale and ticks of a study's x axis (call after plotting): log₁₀ with plain tick labels over
+    :data:`DECADES`, log₂ over a factor 16, else linear; ``positions`` ticked at each value, categories by
+    ``labels``."""
+    span = x.max() / x.min() if numeric and len(x) and x.min() > 0 else 1.0
+    if span >= DECADES:
+        ax.set_xscale("log")
+        _log_axis(ax.xaxis)
+    elif span > 16:
         ax.set_xscale("log", base=2)
     if numeric and positions is not None:
         ax.set_xticks(sorted(set(x)), [f"{v:g}" for v in sorted(set(x))])
         ax.xaxis.set_minor_formatter(NullFormatter())
     if not numeric:
-        ax.set_xticks(x, [str(v) for v in values], rotation=30, ha="right", fontsize=7)
+        ax.set_xticks(x, [str(v) for v in labels], rotation=30, ha="right", fontsize=7)
+
+
+def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, metric: str,
+                positions: Sequence[float] | None = None, x_label: str | None = None) -> bytes:
+    """``metric`` against the swept ``key``: one line per column of ``table`` (index: the key's values).
+
+    ``positions`` (one number per index value, e.g. the number of views of a
+    view subset) and ``x_label`` replace the index and the key on the x axis,
+    scaled by :func:`_swept_axis`.
+    """
+    fig = Figure(figsize=(6.0, 3.6))
+    ax = fig.subplots()
+    x, numeric = _swept_x(table.index, positions)
+    for name in table.columns:
+        ax.plot(x, table[name].to_numpy(dtype=float), "o-", color=colours.get(name), label=str(name))
+    _swept_axis(ax, x, numeric, list(table.index), positions)
     ax.set_xlabel(x_label or key, fontsize=8)
     ax.set_ylabel(metric, fontsize=8)
     ax.tick_params(labelsize=7)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
+    fig.tight_layout()
+    return png(fig)
+
+
+STUDY_PANEL_COLUMNS = 5  # panels a row of the headline study figure: about 260 px each on a 1400 px page
+
+
+def study_panels(panels: Sequence[tuple[Column, pd.DataFrame]], baselines: Collection[str], *, key: str,
+                 positions: Sequence[float] | None = None, x_label: str | None = None) -> bytes:
+    """Small multiples: each (column, table) against the swept ``key``, one panel each, one line per column of
+    the table (a method, in :func:`method_colour`, dashed when in ``baselines``); every table indexed by the
+    same swept values. The x axis is scaled by :func:`_swept_axis`, a y axis whose positive values span
+    :data:`DECADES` is logarithmic; non-finite values (a target never reached) are left out."""
+    columns = min(len(panels), STUDY_PANEL_COLUMNS)
+    rows = math.ceil(len(panels) / columns)
+    fig = Figure(figsize=(2.8 * columns, 2.6 * rows + 0.4))
+    axes = fig.subplots(rows, columns, squeeze=False).ravel()
+    methods: dict[str, None] = {}
+    for ax, (column, table) in zip(axes, panels):
+        x, numeric = _swept_x(table.index, positions)
+        values = np.where(np.isfinite(table.to_numpy(dtype=float)), table.to_numpy(dtype=float), np.nan)
+        for k, method in enumerate(table.columns):
+            methods[str(method)] = None
+            ax.plot(x, values[:, k], "--" if method in baselines else "-", marker="o", ms=3, lw=1.2,
+                    color=method_colour(str(method)))
+        finite = values[np.isfinite(values)]
+        if finite.size and finite.min() > 0 and finite.max() / finite.min() >= DECADES:
+            ax.set_yscale("log")
+            _log_axis(ax.yaxis)
+        ax.dataLim.update_from_data_x(x, ignore=False)  # every panel spans every swept value
+        ax.autoscale_view()
+        _swept_axis(ax, x, numeric, list(table.index), positions)
+        ax.set_title(textwrap.fill(column.heading, 30), fontsize=8)
+        ax.set_ylabel({"higher": "higher is better", "lower": "lower is better"}.get(column.better, ""), fontsize=7)
+        ax.set_xlabel(x_label or key, fontsize=7)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        ax.grid(alpha=0.1, which="minor")
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    handles = [Line2D([], [], color=method_colour(m), ls="--" if m in baselines else "-", marker="o", ms=3,
+                      label=f"{m} (baseline)" if m in baselines else m) for m in methods]
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=min(len(handles), 6),
+               fontsize=7)
     fig.tight_layout()
     return png(fig)
 

@@ -413,20 +413,22 @@ def test_a_run_without_ground_truth_omits_what_needs_it(blind_page):
 SWEEP_COLUMNS = [*ENGINE_COLUMNS, Column("ssim", "SSIM (volume)", better="higher")]
 
 
-def write_sweep(root: Path, name: str, study: dict, points: list[tuple[str, dict, float | None]]) -> Path:
-    """A sweep folder as bench.sweep writes it, with hand-made rows and declared columns (``ssim`` None: a
-    failed point)."""
+def write_sweep(root: Path, name: str, study: dict, points: list[tuple[str, dict, float | None]],
+                columns: list[Column] = SWEEP_COLUMNS, extra=None) -> Path:
+    """A sweep folder as bench.sweep writes it, with hand-made rows and declared ``columns`` (``ssim`` None: a
+    failed point); ``extra(method, labels, instant)`` gives further values of a row."""
     store = ResultStore.open(root / f"study-{name}", inputs={"study": study, "profile": "quick"})
     for k, (method, labels, ssim) in enumerate(points):
         key = f"{method}-tiny-{k:04d}"
         failed = ssim is None
         store.write_artifacts(key, volumes=None, truth=None, grid=GRID, times_s=np.array([0.0, 0.1]),
-                              columns=[c.to_dict() for c in SWEEP_COLUMNS])
+                              columns=[c.to_dict() for c in columns])
         rows = [{"run_id": f"study-{name}", "job_key": key, "method": method, "params": "{}", "dataset": "tiny",
                  "dataset_params": "{}", "instant": i, "t_s": 0.1 * i,
                  "ssim": math.nan if failed else ssim - 0.01 * (1 - i), "status": "failed" if failed else "ok",
                  "error": "ValueError: table too large" if failed else "", "wall_s": 10.0 + k,
-                 "study": name, "study_title": study["title"], "study_labels": json.dumps(labels)}
+                 "study": name, "study_title": study["title"], "study_labels": json.dumps(labels),
+                 **(extra(method, labels, i) if extra else {})}
                 for i in (0, 1)]
         store.write_job(key, rows)
     return store.run_dir
@@ -464,16 +466,19 @@ def test_a_view_sweep_orders_the_subsets_by_their_number_of_views(tmp_path):
     rows = re.findall(r"<tr>(.*?)</tr>", body)
     assert "<th>views</th><th>mart</th><th>sart</th>" in rows[0]
     assert [re.search(r"<td class=\"text\">(.*?)</td>", r).group(1) for r in rows[1:]] == ["10", "9,10,11", "1-19"]
-    assert len(images(body)) == 2  # line plot and time bars
+    assert len(images(body)) == 3  # line plot, headline columns and time bars
+    assert "busy machine" not in text and "≈" not in text  # results without load columns
 
 
 def test_the_view_study_plots_against_the_number_of_views_and_bars_keep_the_method_colours(tmp_path, drawn):
     study = {"name": "views", "title": "Views", "rows": "views", "columns": None, "metric": "ssim", "instant": 0}
     points = [(method, {"views": views}, 0.7) for method in ("mart", "sart") for views in ("1-19", "10", "9,10,11")]
     text = write_report(write_sweep(tmp_path, "views", study, points), tmp_path / "v.html").read_text()
-    (line_plot,) = [f.axes[0] for f in drawn if f.axes[0].get_xlabel() == "number of views"]
-    assert [t.get_text() for t in line_plot.get_xticklabels()] == ["1", "3", "19"]
-    assert [list(line.get_xdata()) for line in line_plot.get_lines()] == [[1.0, 3.0, 19.0]] * 2
+    line_plot, headlines = [f.axes[0] for f in drawn if f.axes[0].get_xlabel() == "number of views"]
+    assert headlines.get_title() == "wall time [s]"
+    for ax in (line_plot, headlines):
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["1", "3", "19"]
+        assert [list(line.get_xdata()) for line in ax.get_lines()] == [[1.0, 3.0, 19.0]] * 2
     (bars,) = [f.axes[0] for f in drawn if f.axes[0].get_xlabel() == "wall time per job (s)"]
     swatch = r'background:(#[0-9a-f]{6})"></span>((?:mart|sart)\[[^<]*)<'
     swatches = dict(re.findall(swatch, section(text, "leaderboard")))
@@ -482,6 +487,94 @@ def test_the_view_study_plots_against_the_number_of_views_and_bars_keep_the_meth
     assert {label: colour for label, colour in zip(labels, colours)} == {v: k for k, v in swatches.items()}
     assert not {c for lab, c in zip(labels, colours) if lab.startswith("mart")} & \
         {c for lab, c in zip(labels, colours) if lab.startswith("sart")}
+
+
+PHOTONS = (10.0, 100.0, 1000.0, 10000.0, 100000.0)
+HEADLINE_COLUMNS = [*SWEEP_COLUMNS,
+                    Column("mask_ssim", "SSIM in beamlets", "", "higher", headline=True, nan_ok=True),
+                    Column("mask_nrmse", "NRMSE in beamlets", "", "lower", headline=True, nan_ok=True),
+                    Column("ghost_fraction", "ghost fraction", "", "lower", headline=True, nan_ok=True),
+                    Column("velocity_rms_pct", "velocity RMS error", "% u_max", "lower", "pair", headline=True,
+                           nan_ok=True)]
+
+
+def photon_values(method: str, labels: dict, instant: int) -> dict:
+    """Rows of a photon sweep: quality improving with the photons, worse at instant 1; the constant baseline
+    scores no velocity; the velocity error spans two decades."""
+    photons = labels["poiseuille.photons_peak"]
+    noise = 1.0 / math.sqrt(photons)
+    return {"baseline": method == "constant", "mask_ssim": (0.9 - 0.1 * instant) * (1.0 - noise),
+            "mask_nrmse": 0.3 * noise + 0.01 * instant, "ghost_fraction": 0.5 * noise,
+            "velocity_rms_pct": math.nan if method == "constant" else 1000.0 * noise * (1.0 + (method == "sart"))}
+
+
+def test_a_photon_sweep_draws_every_headline_column_per_method_on_log_axes(tmp_path, drawn):
+    study = {"name": "photons", "title": "Photons", "rows": "poiseuille.photons_peak", "columns": None,
+             "metric": "mask_ssim", "instant": 1}
+    points = [(method, {"poiseuille.photons_peak": p}, 0.7) for method in ("rld", "sart", "constant") for p in PHOTONS]
+    run_dir = write_sweep(tmp_path, "photons", study, points, HEADLINE_COLUMNS, photon_values)
+    text = write_report(run_dir, tmp_path / "p.html").read_text()
+    body = section(text, "study")
+    assert "<h4>Headline columns against poiseuille.photons_peak</h4>" in body
+    assert len(images(body)) == 3 and "<th>poiseuille.photons_peak</th>" in body  # the study table stays
+    (fig,) = [f for f in drawn if any(ax.get_title() == "SSIM in beamlets" for ax in f.axes)]
+    panels = {ax.get_title(): ax for ax in fig.axes if ax.get_visible()}
+    assert set(panels) == {"SSIM in beamlets", "NRMSE in beamlets", "ghost fraction", "velocity RMS error [% u_max]",
+                           "wall time [s]"}
+    methods = ("constant", "rld", "sart")
+    for title, ax in panels.items():
+        lines = ax.get_lines()
+        assert [to_hex(line.get_color()) for line in lines] == [report_figures.method_colour(m) for m in methods]
+        assert [line.get_linestyle() for line in lines] == ["--", "-", "-"], title  # the baseline dashed
+        assert all(list(line.get_xdata()) == list(PHOTONS) for line in lines)
+        assert ax.get_xscale() == "log" and ax.xaxis.get_transform().base == 10, title  # five decades
+    # Per-instant columns at the worst instant (instant 1 for both), as the leaderboard takes them.
+    rld_ssim, rld_nrmse = (panels[t].get_lines()[1].get_ydata() for t in ("SSIM in beamlets", "NRMSE in beamlets"))
+    assert rld_ssim == pytest.approx([0.8 * (1.0 - 1.0 / math.sqrt(p)) for p in PHOTONS])
+    assert rld_nrmse == pytest.approx([0.3 / math.sqrt(p) + 0.01 for p in PHOTONS])
+    assert panels["velocity RMS error [% u_max]"].get_yscale() == "log"  # 316 … 3.2: two decades
+    assert panels["wall time [s]"].get_yscale() == "linear" and panels["SSIM in beamlets"].get_yscale() == "linear"
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["constant (baseline)", "rld", "sart"]
+
+
+BUSY_COLUMNS = [*SWEEP_COLUMNS, Column("time_to_target_wall", "wall time to the target", "s", "lower", "job",
+                                       headline=True, digits=".3g")]
+LOADS = {0.5: ("vm | Xeon | 2 CPUs | Linux", 1.0, 5.0), 1.0: ("vm | Xeon | 2 CPUs | Linux", 1.5, 1.9),
+         1.5: ("a box", 4.5, 3.0), 2.0: (None, math.nan, math.nan)}
+"""Per relaxation: machine, load before and after: busy on 2 cores; idle; busy on this machine's 4; not recorded."""
+
+
+def busy_values(method: str, labels: dict, instant: int) -> dict:
+    machine, before, after = LOADS[labels["sart.relaxation"]]
+    return {"machine": machine, "load_before": before, "load_after": after, "cpu_s": 20.0, "scoring_s": 1.0,
+            "peak_mem_mb": 500.0, "time_to_target_wall": 3.0}
+
+
+def test_timings_of_jobs_on_a_busy_machine_are_marked_doubtful(tmp_path, monkeypatch):
+    monkeypatch.setattr(report.os, "cpu_count", lambda: 4)  # the machine writing the report
+    study = {"name": "relax", "title": "Relaxation", "rows": "sart.relaxation", "columns": None, "metric": "ssim",
+             "instant": 0}
+    points = [("sart", {"sart.relaxation": r}, 0.7) for r in LOADS]
+    text = write_report(write_sweep(tmp_path, "relax", study, points, BUSY_COLUMNS, busy_values),
+                        tmp_path / "b.html").read_text()
+    headings = {c.name: c.heading for c in BUSY_COLUMNS}
+    timings, others = ("wall_s", "time_to_target_wall"), ("peak_mem_mb",)
+    board = {r: cells_of(text, "leaderboard", f"sart[relaxation={r}]") for r in LOADS}
+    cost = {r: cells_of(text, "cost", f"sart[relaxation={r}]") for r in LOADS}
+    for relaxation, load in ((0.5, "load 5.0 on 2 cores"), (1.5, "load 4.5 on 4 cores")):
+        for cells, names in ((board[relaxation], timings), (cost[relaxation], ("wall_s", "cpu_s"))):
+            for name in names:
+                attributes, content = cells[headings[name]].split("|", 1)
+                assert "busy" in attributes and content.startswith(f'<span title="machine busy: {load}">≈ '), name
+        for cells, names in ((board[relaxation], others), (cost[relaxation], ("scoring_s", "peak_mem_mb"))):
+            assert all("busy" not in cells[headings[n]] and "≈" not in cells[headings[n]] for n in names)
+    for relaxation in (1.0, 2.0):  # idle, or no load recorded
+        cells = [*board[relaxation].values(), *cost[relaxation].values()]
+        assert not any("busy" in c or "≈" in c for c in cells)
+    notes = re.findall(r'<p class="note">(.*?)</p>', section(text, "leaderboard"))
+    (warning,) = [n for n in notes if "busy machine" in n]
+    assert warning.startswith("2 of 4 job(s) ran on a busy machine") and "up to 5.0" in warning
 
 
 # ------------------------------------------------------------------ the figures, as drawn
