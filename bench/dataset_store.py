@@ -455,14 +455,16 @@ def rebuild_command(path: Path) -> str:
     except (BenchError, KeyError):
         return f"delete {path} and build it again with 'python -m bench datasets build NAME'"
     stored = meta.get("params", {})
+    preset = stored.get("preset")  # given as --imaging: the command line's default preset is not the plug-in's
+    base = {"preset": preset} if preset is not None else {}
 
     def changes(profile: str) -> dict[str, Any]:
-        defaults = params_dict(plugin.make_params(profile))
+        defaults = params_dict(plugin.make_params(profile, base))
         return {k: v for k, v in stored.items() if k in defaults and defaults[k] != v}
 
     profile = min(PROFILES, key=lambda p: len(changes(p)))
     words = ["python", "-m", "bench", "datasets", "build", meta["dataset"], "--profile", profile, "--out",
-             str(path.parent)]
+             str(path.parent)] + (["--imaging", preset] if preset is not None else [])
     for key, value in changes(profile).items():
         text = ",".join(map(str, value)) if isinstance(value, list) else str(value)
         words += ["--set", f"{key}={text}"]

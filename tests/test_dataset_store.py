@@ -32,7 +32,7 @@ from bench.registry import default_registry
 from bench.synthesis import ground_truth
 
 ROOT = Path(__file__).resolve().parent.parent
-SMALL = ["--set", "grid=32", "--set", "max_points=20000", "--quiet"]
+SMALL = ["--set", "grid=32", "--set", "max_points=20000", "--imaging", "ideal", "--quiet"]  # the plug-in default
 SMALL_OVERRIDES = {"grid": "32", "max_points": "20000"}
 
 
@@ -248,7 +248,8 @@ def test_a_changed_entry_is_refused_by_name_with_the_command_that_rebuilds_it(bu
     assert message in text and "\n" not in text
     assert text.endswith(f"rebuild it with: {dataset_store.rebuild_command(entry)}")
     assert dataset_store.rebuild_command(entry) == (f"python -m bench datasets build poiseuille --profile quick "
-                                                    f"--out {tmp_path} --set max_points=20000 --set grid=32")
+                                                    f"--out {tmp_path} --imaging ideal --set max_points=20000 "
+                                                    f"--set grid=32")
 
 
 @pytest.mark.parametrize("damage", ["pixels overwritten", "truncated", "built before hashes"])
@@ -356,7 +357,7 @@ def test_set_may_name_the_dataset_being_built(built, capsys):
     root = built.parent
     capsys.readouterr()
     assert main(["datasets", "build", "poiseuille", "--out", str(root), "--set", "poiseuille.grid=32",
-                 "--set", "max_points=20000", "--quiet"]) == 0
+                 "--set", "max_points=20000", "--set", "preset=ideal", "--quiet"]) == 0
     assert capsys.readouterr().out.startswith(f"reused {built}")
     assert main(["datasets", "build", "poiseuille", "--out", str(root), "--set", "turbulent.seed=3"]) == 2
     err = capsys.readouterr().err
