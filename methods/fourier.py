@@ -6,9 +6,15 @@ trained with the same rays, samples, iterations and optimiser as ``hash``.
 The learning rate differs: 5e-4, NeRF's rate for deep ReLU MLPs. Measured on
 a 3-view, binning-8 problem (80 iterations of 256 rays × 16 samples, the
 12 × 400 network): projection SSIM 0.66 at 5e-4, 0.43 at 2e-3 and 0.05 at
-the hash grid's 1e-2, where the network does not train at all. The quick
-profile's 4 × 128 network trains best at 2e-3 (volume SSIM 0.93 against
-0.85 at 5e-4 after 600 iterations, binning 4); the quick profile stops at 400.
+the hash grid's 1e-2, where the network does not train at all.
+
+The quick profile is chosen by measurement within the hash quick profile's
+budget (docs/neural.md, *Quick profiles*): 6 frequencies, a 3 × 64 network,
+800 iterations at 2e-3. With the thesis' 12 frequencies the finest features
+have a period of 1.8 µm on a 24 µm grid and the small network never
+separated the two instants (velocity error 65 % of u_max); with 6 (finest
+period 112 µm, beamlet FWHM 90 µm) it reaches 11 % and a beamlet-mask NRMSE
+of 0.065, the hash quick profile's 8.9 % and 0.080.
 """
 
 from __future__ import annotations
@@ -40,12 +46,14 @@ class Fourier(NeuralMethod):
     name = "fourier"
     description = "FluidNeRF neural field, Fourier positional encoding, 12 × 400 MLP (Kelly & Thurow)"
     Params = FourierParams
-    # quick: 512 rays × 24 samples (37 % of 1024 × 32) keeps the quick Poiseuille figures (mask NRMSE 0.131
-    # against 0.129, velocity error 71 % against 69 % of u_max: it never separates the instants either way);
-    # with the sampling below 0.130 and 65 %, in 17 s instead of 33 s on 2 cores.
     profiles = {
-        "quick": {"iterations": 400, "rays": 512, "samples": 24, "depth": 4, "width": 128, "learning_rate": 2e-3,
-                  "eval_every": 100, "ray_sampling": "intensity", "depth_sampling": "occupancy"},
+        # quick: docs/neural.md, Quick profiles (measured against the hash quick profile's budget)
+        "quick": {"iterations": 800, "rays": 512, "samples": 24, "frequencies": 6, "depth": 3, "width": 64,
+                  "learning_rate": 2e-3, "eval_every": 100, "ray_sampling": "intensity", "depth_sampling": "occupancy"},
+        # medium (``reproduce thesis``: binning 2, 128³, 12 µm voxels): 8 frequencies (finest period 28 µm)
+        "medium": {"iterations": 2000, "rays": 1024, "samples": 32, "frequencies": 8, "depth": 3, "width": 64,
+                   "learning_rate": 2e-3, "eval_every": 250,
+                   "ray_sampling": "intensity", "depth_sampling": "occupancy"},
         "paper": {},
     }
 

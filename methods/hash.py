@@ -56,6 +56,10 @@ class Hash(NeuralMethod):
     profiles = {
         "quick": {"iterations": 600, "rays": 768, "samples": 24, "log2_table_size": 17, "eval_every": 100,
                   "ray_sampling": "intensity", "depth_sampling": "occupancy"},  # docs/neural.md: sampling
+        # medium (``reproduce thesis``: binning 2, 128³): the paper network, a quarter of the paper batch, half its
+        # iterations, sampling where the signal is (docs/thesis.md)
+        "medium": {"iterations": 2000, "rays": 1024, "samples": 32, "eval_every": 250,
+                   "ray_sampling": "intensity", "depth_sampling": "occupancy"},
         "paper": {},
     }
 

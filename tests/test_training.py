@@ -229,3 +229,14 @@ def test_profiles_and_paper_defaults(methods):
         assert quick.iterations < 4000
         with pytest.raises(BaseException):
             quick.iterations = 1  # frozen
+
+
+def test_medium_profiles_lie_between_quick_and_paper(methods):
+    """``reproduce thesis --profile medium`` trains each field with more samples than quick and fewer than paper."""
+    for cls in methods.values():
+        quick, medium, paper = (cls.make_params(profile) for profile in ("quick", "medium", "paper"))
+
+        def work(p) -> int:
+            return p.iterations * p.rays * p.samples
+
+        assert work(quick) < work(medium) < work(paper)
