@@ -113,3 +113,29 @@ def test_the_text_table_lists_every_figure():
     text = reproduce.comparison_text(reproduce.comparison(_fake_table()))
     assert len(text.splitlines()) == len(reproduce.THESIS_FIGURES) + 1
     assert not math.isnan(reproduce.comparison(_fake_table()).ours.iloc[0])
+
+
+def test_the_command_runs_the_plan_and_hands_the_section_to_the_report(monkeypatch, tmp_path, capsys):
+    """The command's wiring, with the run and the report replaced (no training here)."""
+    from types import SimpleNamespace
+
+    ran, written = [], []
+
+    def fake_run(plan, *, out, data_root, progress):
+        ran.append(plan)
+        return SimpleNamespace(table=_fake_table(), run_dir=tmp_path / plan.run_id, computed=["a"], reused=[],
+                               skipped=[], failed=False)
+
+    def fake_report(run_dir, out=None, *, progress=False, extra_sections=()):
+        written.append((run_dir, list(extra_sections)))
+        return tmp_path / "index.html"
+
+    monkeypatch.setattr(reproduce, "run", fake_run)
+    monkeypatch.setattr("bench.report.write_report", fake_report)
+    assert cli.main(["reproduce", "thesis", "--out", str(tmp_path), "--data", str(tmp_path), "--quiet"]) == 0
+    assert [sorted((j.method.name, j.dataset.name) for j in p.jobs()) for p in ran] == [sorted(reproduce.THESIS_CASES)]
+    (run_dir, sections), = written
+    assert run_dir == tmp_path / ran[0].run_id
+    assert [title for title, _ in sections] == [reproduce.SECTION_TITLE]
+    assert "Table 4.5" in sections[0][1]
+    assert "Table 4.6" in capsys.readouterr().out
