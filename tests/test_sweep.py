@@ -45,7 +45,7 @@ def _study(tmp_path: Path, text: str = TINY) -> Path:
 def _args(study: Path, tmp_path: Path, **kw) -> argparse.Namespace:
     base = dict(study=study, profile="quick", executor="local", workers=1, address=None, cpus_per_job=1.0,
                 device="cpu", out=tmp_path / "results", data=tmp_path / "data", quiet=True, report=False,
-                calibration=None)
+                calibration=None, imaging="ideal")
     return argparse.Namespace(**{**base, **kw})
 
 
