@@ -26,7 +26,6 @@ import html
 import json
 import math
 from dataclasses import dataclass, fields
-from pathlib import Path
 from typing import Any
 
 import pandas as pd
@@ -52,6 +51,8 @@ class ThesisFigure:
 
     ``instant`` is None for per-job quantities (training time). ``truth`` is
     the thesis' reference value where it gives one (FWHM of its ground truth).
+    ``value`` is in the unit of the result column: SSIM 1, MSE of the
+    [0, 1]-normalised volumes, PSNR dB, FWHM µm, training time s.
     """
 
     method: str
