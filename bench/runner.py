@@ -46,8 +46,10 @@ from bench.results import ResultStore, job_cache
 
 PROBLEM = "problem"
 ENGINE = Path(__file__).resolve().parent
-# Engine modules that only present results: left out of the code version, so editing them recomputes nothing.
-PRESENTATION = ("cli.py", "leaderboard.py", "report.py", "report_figures.py", "study.py", "sweep.py")
+# Engine modules that only present results or drive runs without changing a job's rows (the comparison
+# between jobs, the thesis reproduction, timeit): left out of the code version, so editing them recomputes nothing.
+PRESENTATION = ("agreement.py", "cli.py", "leaderboard.py", "report.py", "report_figures.py", "reproduce.py",
+                "study.py", "sweep.py", "timing.py")
 
 
 @dataclass(frozen=True)
