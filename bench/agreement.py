@@ -129,18 +129,16 @@ def agreement_tables(run_dir: Path, table: pd.DataFrame) -> tuple[pd.DataFrame, 
         names = [n for n in volumes if volumes[n] is not None]
         n_instants = min(len(volumes[n]) for n in names) if names else 0
         for instant in range(n_instants):
-            ssim = {}
-            for a, b in combinations(names, 2):
+            last = instant == n_instants - 1
+            for a, b in combinations(names, 2):  # one normalisation and support per pair, both directions
                 va, vb = normalise_pair(volumes[a][instant], volumes[b][instant], "percentile")
-                ssim[a, b] = ssim[b, a] = volume_ssim(va, vb, mask=support(va, vb))
-            for method in names:
-                for reference in names:
-                    if method == reference or method == TRUTH:
+                mask = support(va, vb)
+                ssim = volume_ssim(va, vb, mask=mask)
+                for (method, v), (reference, r) in (((a, va), (b, vb)), ((b, vb), (a, va))):
+                    if method == TRUTH:  # the truth is a reference, never compared itself
                         continue
-                    va, vb = normalise_pair(volumes[method][instant], volumes[reference][instant], "percentile")
-                    last = instant == n_instants - 1
                     rows.append({"dataset": dataset, "instant": instant, "method": method, "reference": reference,
-                                 "ssim": ssim[method, reference], "nrmse": nrmse(va, vb, support(va, vb)),
+                                 "ssim": ssim, "nrmse": nrmse(v, r, mask),
                                  "velocity_diff_pct": float("nan") if last else _velocity_difference(
                                      speeds.get(method, pd.DataFrame()), speeds.get(reference, pd.DataFrame()),
                                      instant)})

@@ -32,10 +32,11 @@ import socket
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 import scipy.io
@@ -319,8 +320,7 @@ def ensure_dataset(name: str, *, root: Path, overrides: Mapping[str, Any] | None
             return final
         if problem:
             _announce(f"rebuilding {final}: {problem}")
-        work = _work_folder(root, final)
-        try:
+        with build_folder(root, final) as work:
             token = _BUILD_CALIBRATION.set(geometry)
             try:
                 plugin().build(params, work, progress=progress)
@@ -332,18 +332,35 @@ def ensure_dataset(name: str, *, root: Path, overrides: Mapping[str, Any] | None
                 raise DatasetError(f"dataset plug-in {name!r} ignored --calibration: its build must render with "
                                    "bench.dataset_store.build_geometry()")
             _seal(work, calibration, calibration_hash)
-            work.chmod(0o777 & ~_umask())  # mkdtemp makes it private
-            if final.exists():  # a damaged or incomplete entry: moved aside, then removed
-                old = _work_folder(root, final)
-                os.replace(final, old / final.name)
-                os.replace(work, final)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(work, final)
-        except BaseException:
-            shutil.rmtree(work, ignore_errors=True)
-            raise
+            publish(work, final, replace=True)  # a damaged or incomplete entry is replaced
     return final
+
+
+@contextmanager
+def build_folder(root: Path, final: Path) -> Iterator[Path]:
+    """A temporary folder in ``root`` to build entry ``final`` in (:func:`_work_folder`, so
+    :func:`remove_stale_builds` finds it after a kill), removed on any error or interrupt."""
+    work = _work_folder(root, final)
+    try:
+        yield work
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+
+
+def publish(work: Path, final: Path, *, replace: bool) -> None:
+    """Rename the complete build folder ``work`` to ``final``. Where ``final`` exists, ``replace`` moves it aside
+    and removes it; otherwise ``work`` is dropped (another process published the same entry meanwhile)."""
+    work.chmod(0o777 & ~_umask())  # mkdtemp makes it private
+    if not final.exists():
+        os.replace(work, final)
+    elif replace:
+        old = _work_folder(final.parent, final)
+        os.replace(final, old / final.name)
+        os.replace(work, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- verification

@@ -18,13 +18,10 @@ import argparse
 import hashlib
 import json
 import math
-import os
 import re
-import shutil
-import tempfile
 import time
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -209,19 +206,12 @@ def import_recording(
     final = root / f"{name}-{_inputs_key(name, inputs, settings)}"
     if (final / "meta.json").is_file():
         return final
-    from bench.dataset_store import _umask
+    from bench.dataset_store import build_folder, publish, remove_stale_builds
 
-    work = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=root))
-    try:
+    remove_stale_builds(root)
+    with build_folder(root, final) as work:
         _write(work, name, description, geometry, frames, ref, settings, [str(Path(f).resolve()) for f in inputs])
-        work.chmod(0o777 & ~_umask())  # mkdtemp makes it private
-        if final.exists():  # imported meanwhile by another process
-            shutil.rmtree(work, ignore_errors=True)
-        else:
-            os.replace(work, final)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
+        publish(work, final, replace=False)  # an entry imported meanwhile by another process is kept
     return final
 
 

@@ -286,14 +286,14 @@ def make_plan(
     geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else FIMicGeometry.default()
     geometry.subset(views)
     selected = {"methods": _names(methods, "methods", registry), "datasets": _names(datasets, "datasets", registry)}
-    classes = {(kind, name): _plugin(kind, name, registry, data_root) for kind, names in selected.items()
-               for name in names}
+    classes = {(kind, name): _plugin(kind, name, registry, data_root)
+               for kind, names in {**selected, "metrics": registry.names("metrics")}.items() for name in names}
     routed = _route(assignments, selected, registry)
 
     def choices(kind: str, names: list[str]) -> tuple[Choice, ...]:
         out = []
         for name in names:
-            cls = classes.get((kind, name)) or registry.get(kind, name)
+            cls = classes[(kind, name)]
             overrides = routed.get(name, {})
             if kind == "datasets":
                 overrides = with_preset(cls, overrides, imaging)
