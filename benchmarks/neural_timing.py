@@ -2,15 +2,16 @@
 
 A plain script for figures and docs (not part of the test suite)::
 
-    .venv/bin/python benchmarks/neural_timing.py [--iterations 10] [--fourier-iterations 3]
+    .venv/bin/python benchmarks/neural_timing.py [--iterations 10] [--fourier-iterations 3] [--rays 2048 --samples 64]
 
 Each iteration is :func:`bench.neural.train.training_step` at the thesis
-sizes: 2048 rays × 64 samples (Table 3.1), the ``paper`` networks (hash:
+sizes unless ``--rays`` / ``--samples`` say otherwise: 2048 rays × 64 samples (Table 3.1), the ``paper`` networks (hash:
 Table 4.3, L = 12, F = 2, T = 2¹⁹, N 64…512, MLP 3 × 64; Fourier: 12
 frequencies, MLP 12 × 400), Adam. The problem is the 19 default views at
 binning 4 with uniform random pixel values: an iteration's cost does not
 depend on them. One warm-up iteration (kernel compilation, first-touch
-allocation) is not timed; the median over the timed iterations is printed.
+allocation) is not timed; the median over the timed iterations is printed,
+with the 1-minute load average before and after.
 """
 
 from __future__ import annotations
@@ -42,10 +43,11 @@ def timing_problem(binning: int = 4) -> Problem:
     return Problem("timing", geometry, images, np.array([0.0, 0.1]), EvalGrid((16, 16, 16)))
 
 
-def seconds_per_iteration(method: str, overrides: dict, problem: Problem, iterations: int) -> float:
+def seconds_per_iteration(method: str, overrides: dict, problem: Problem, iterations: int,
+                          rays: int = RAYS, samples: int = SAMPLES) -> float:
     """Median wall time of ``iterations`` training steps of ``method``'s paper network."""
     cls = default_registry().get("methods", method)
-    instance = cls(cls.make_params("paper", {"rays": RAYS, "samples": SAMPLES, **overrides}))
+    instance = cls(cls.make_params("paper", {"rays": rays, "samples": samples, **overrides}))
     p = instance.params
     make_encoding, _ = instance.encoding()
     field = seeded_field(make_encoding, p.depth, p.width, problem.eval_grid.bounds_um, p.seed)
@@ -65,16 +67,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--iterations", type=int, default=10, help="timed iterations per hash variant")
     parser.add_argument("--fourier-iterations", type=int, default=3, help="timed iterations of the 12 × 400 MLP")
+    parser.add_argument("--rays", type=int, default=RAYS, help="rays per iteration (Table 3.1: 2048)")
+    parser.add_argument("--samples", type=int, default=SAMPLES, help="samples per ray (Table 3.1: 64)")
     args = parser.parse_args()
+    if min(args.iterations, args.fourier_iterations, args.rays, args.samples) < 1:
+        parser.error("--iterations, --fourier-iterations, --rays and --samples must be ≥ 1")
     problem = timing_problem()
+    size = {"rays": args.rays, "samples": args.samples}
+    load_before = os.getloadavg()[0]
     rows = [
         ("hash reference (pure PyTorch)", seconds_per_iteration("hash", {"implementation": "reference"},
-                                                                problem, args.iterations)),
+                                                                problem, args.iterations, **size)),
         ("hash fast (numba kernels)", seconds_per_iteration("hash", {"implementation": "fast"},
-                                                            problem, args.iterations)),
-        ("fourier (12 × 400 MLP)", seconds_per_iteration("fourier", {}, problem, args.fourier_iterations)),
+                                                            problem, args.iterations, **size)),
+        ("fourier (12 × 400 MLP)", seconds_per_iteration("fourier", {}, problem, args.fourier_iterations, **size)),
     ]
-    print(f"{RAYS} rays × {SAMPLES} samples per iteration, paper networks, torch {torch.__version__}, "
+    print(f"1-min load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after")
+    print(f"{args.rays} rays × {args.samples} samples per iteration, paper networks, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}")
     for name, seconds in rows:
         print(f"  {name:32s} {seconds:8.3f} s/iteration   4000 iterations: {4000 * seconds / 60:7.1f} min")
