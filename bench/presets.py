@@ -6,7 +6,8 @@ lab's values except the photon budget). The values and their sources are
 in docs/imaging.md:
 
 * ``ideal``: exact line integrals, no noise, no blur, exact calibration;
-* ``thesis``: the thesis' Monte Carlo splatting (convergence stop at 0.5 %), nothing else;
+* ``thesis``: the thesis' Monte Carlo splatting (convergence stop at 0.5 %) and its image smoothing
+  (Appendix 1 names ``gaussian_filter`` without a σ; 1 px assumed, docs/imaging.md), nothing else;
 * ``lab``: photobleached contrast (dark tags on the Rhodamine 6G background),
   a scientific CMOS camera with 10⁴ photons per pixel of dye fluorescence and
   5 % stray light, the FIMic PSF, 0.35 px calibration error (thesis: volume
@@ -27,17 +28,22 @@ from bench.errors import ParameterError
 
 # Rhodamine 6G in water at 25 °C, 4.14e-10 m²/s (Gendron et al., J. Fluoresc. 18, 2008), in µm²/s.
 RHODAMINE_6G_DIFFUSION_UM2_S = 414.0
+# The thesis smooths its synthetic images (Appendix 1: scipy.ndimage.gaussian_filter) without giving σ;
+# 1 full-resolution px is assumed (docs/imaging.md: what it changes, measured).
+THESIS_SMOOTHING_PX = 1.0
 
 PRESETS: dict[str, dict[str, Any]] = {
     "ideal": {"renderer": "exact", "contrast": "bright", "camera": False, "photons_peak": 1.0e4,
-              "background_fraction": 0.0, "optics": "none", "calibration_error_px": 0.0, "diffusion_um2_s": 0.0},
+              "background_fraction": 0.0, "blur_sigma_px": 0.0, "optics": "none", "calibration_error_px": 0.0,
+              "diffusion_um2_s": 0.0},
     "thesis": {"renderer": "montecarlo", "contrast": "bright", "camera": False, "photons_peak": 1.0e4,
-               "background_fraction": 0.0, "optics": "none", "calibration_error_px": 0.0, "diffusion_um2_s": 0.0},
+               "background_fraction": 0.0, "blur_sigma_px": THESIS_SMOOTHING_PX, "optics": "none",
+               "calibration_error_px": 0.0, "diffusion_um2_s": 0.0},
     "lab": {"renderer": "exact", "contrast": "bleached", "camera": True, "photons_peak": 1.0e4,
-            "background_fraction": 0.05, "optics": "fimic", "calibration_error_px": 0.35,
+            "background_fraction": 0.05, "blur_sigma_px": 0.0, "optics": "fimic", "calibration_error_px": 0.35,
             "diffusion_um2_s": RHODAMINE_6G_DIFFUSION_UM2_S},
     "low_light": {"renderer": "exact", "contrast": "bleached", "camera": True, "photons_peak": 300.0,
-                  "background_fraction": 0.05, "optics": "fimic", "calibration_error_px": 0.35,
+                  "background_fraction": 0.05, "blur_sigma_px": 0.0, "optics": "fimic", "calibration_error_px": 0.35,
                   "diffusion_um2_s": RHODAMINE_6G_DIFFUSION_UM2_S},
 }
 PRESET_FIELDS = tuple(PRESETS["ideal"])
@@ -74,6 +80,7 @@ def apply_preset(params: Any) -> None:
         if getattr(params, name) not in choices:
             raise ParameterError(f"{name} must be one of {', '.join(choices)}, not {getattr(params, name)!r}")
     _non_negative(params, "background_fraction", "(stray light per photons_peak)")
+    _non_negative(params, "blur_sigma_px", "px (Gaussian smoothing of the images)")
     _non_negative(params, "calibration_error_px", "px (RMS offset error)")
     _non_negative(params, "calibration_tilt_error", "(RMS slope error)")
     _non_negative(params, "diffusion_um2_s", "µm²/s")

@@ -70,7 +70,6 @@ class SynthesisParams:
     crossing_angle_deg: float = 30.0  # between the two families of the crossing layout
     crossing_shift_um: float = 0.0  # of the second family's grid along the azimuth (0: they cross at the anchors)
     grid: int = 256  # ground-truth voxels per axis (thesis §3.2.3)
-    blur_sigma_px: float = 0.0  # Gaussian blur of the images, px (0: off)
     map_stride: int = 16  # coarsest voxel stride of the exact inverse flow map in x, y (refined where needed)
     # --- imaging (docs/imaging.md): None takes the value of ``preset`` (bench/presets.py) ---
     preset: str = "ideal"  # ideal, thesis, lab or low_light (docs/imaging.md)
@@ -79,6 +78,7 @@ class SynthesisParams:
     camera: bool | None = None  # counts with shot and read noise (False: noise-free, scaled to 16 bits)
     photons_peak: float | None = None  # photons per px at the brightest tag pixel (bleached: of the dye)
     background_fraction: float | None = None  # uniform stray light, in units of photons_peak
+    blur_sigma_px: float | None = None  # Gaussian smoothing of the images, full-resolution px (0: off)
     bleach_depth: float = 0.5  # bleached fraction of the dye at a beamlet's peak (assumed)
     reference_frames: int = 10  # bleached: frames averaged into the untagged reference
     quantum_efficiency: float = Camera.quantum_efficiency  # e⁻ per photon (sCMOS, docs/imaging.md)
@@ -102,8 +102,8 @@ class SynthesisParams:
             raise ParameterError(f"need 1 ≤ batch_points ≤ max_points (got {self.batch_points}, {self.max_points})")
         if not 0 < self.tolerance < 1:
             raise ParameterError(f"tolerance must lie in (0, 1), not {self.tolerance}")
-        if self.grid < 4 or self.blur_sigma_px < 0 or self.map_stride < 1:
-            raise ParameterError("need grid ≥ 4, blur_sigma_px ≥ 0 and map_stride ≥ 1")
+        if self.grid < 4 or self.map_stride < 1:
+            raise ParameterError("need grid ≥ 4 and map_stride ≥ 1")
         apply_preset(self)
         beamlets = self.beamlet_array()
         _check_inside(beamlets, self.eval_grid().bounds_um, self.beamlet_length_um)

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from bench.geometry import FIMicGeometry
-from bench.neural.field import seeded_field
+from bench.neural.field import CPU_ACTIVATION_BYTES, seeded_field
 from bench.neural.train import TrainingData, make_optimizer, training_step
 from bench.problem import EvalGrid, Problem
 from bench.registry import default_registry
@@ -63,6 +63,23 @@ def seconds_per_iteration(method: str, overrides: dict, problem: Problem, iterat
     return statistics.median(times[1:])
 
 
+def mlp_seconds(rays: int, samples: int, iterations: int) -> float:
+    """Median wall time of forward + backward through the paper hash MLP alone (no encoding, no rendering):
+    the part of an iteration that the encoding kernels cannot remove."""
+    cls = default_registry().get("methods", "hash")
+    instance = cls(cls.make_params("paper", {"implementation": "fast"}))
+    p = instance.params
+    field = seeded_field(instance.encoding()[0], p.depth, p.width, ((0, 1),) * 3, p.seed)
+    inputs = torch.rand(rays * samples, field.encoding.n_output_dims + 1)
+    chunk = max(1024, CPU_ACTIVATION_BYTES // (4 * p.width))  # as NeuralField.forward chunks on the CPU
+    times = []
+    for _ in range(iterations + 1):
+        start = time.perf_counter()
+        torch.cat([field.network(part) for part in inputs.split(chunk)]).sum().backward()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times[1:])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--iterations", type=int, default=10, help="timed iterations per hash variant")
@@ -82,11 +99,13 @@ def main() -> None:
                                                             problem, args.iterations, **size)),
         ("fourier (12 × 400 MLP)", seconds_per_iteration("fourier", {}, problem, args.fourier_iterations, **size)),
     ]
+    mlp_only = mlp_seconds(args.rays, args.samples, args.iterations)
     print(f"1-min load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after")
     print(f"{args.rays} rays × {args.samples} samples per iteration, paper networks, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}")
     for name, seconds in rows:
         print(f"  {name:32s} {seconds:8.3f} s/iteration   4000 iterations: {4000 * seconds / 60:7.1f} min")
+    print(f"  {'hash MLP alone (fwd + bwd)':32s} {mlp_only:8.3f} s/iteration   (the floor of the fast path)")
     reference, fast, fourier = (s for _, s in rows)
     print(f"  reference / fast   = {reference / fast:6.2f}")
     print(f"  fourier / fast     = {fourier / fast:6.2f}")

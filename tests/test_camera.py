@@ -83,6 +83,9 @@ def test_presets_fill_unset_fields_and_overrides_win():
         assert {k: getattr(params, k) for k in PRESET_FIELDS} == values
     with pytest.raises(ParameterError, match="montecarlo renderer has no optics"):
         plugin.make_params("quick", {"preset": "thesis", "optics": "fimic"})
+    assert plugin.make_params("quick", {"preset": "thesis", "blur_sigma_px": "0"}).blur_sigma_px == 0.0
+    with pytest.raises(ParameterError, match="blur_sigma_px must be a finite number ≥ 0 px"):
+        plugin.make_params("quick", {"preset": "thesis", "blur_sigma_px": "-1"})
 
 
 def test_background_fit_ignores_the_tags():

@@ -11,6 +11,7 @@ import pytest
 from bench.beamlets import BeamletArray, sigma_um
 from bench.classical import isotropic_nz, resample
 from bench.geometry import FIMicGeometry
+from bench.presets import THESIS_SMOOTHING_PX
 from bench.problem import EvalGrid
 from bench.projector import ShiftAddProjector
 from bench.registry import default_registry
@@ -87,6 +88,21 @@ def test_monte_carlo_converges_to_the_exact_images_as_one_over_root_n(case):
     rms = [math.sqrt(np.mean((_monte_carlo(beamlets, transport, n) - exact) ** 2)) for n in (20_000, 80_000)]
     assert 1.75 < rms[0] / rms[1] < 2.25, rms
     assert rms[1] < 0.05 * exact.max()
+
+
+def test_the_thesis_smoothing_lowers_the_monte_carlo_noise_and_keeps_the_mass():
+    """σ = 1 px on both renderers: the Monte Carlo images come closer to the exact ones (noise ≈ ×0.3)."""
+    beamlets = BeamletArray.grid()
+    params = SynthesisParams(grid=16, preset="thesis", batch_points=20_000, max_points=20_000)
+    assert params.blur_sigma_px == THESIS_SMOOTHING_PX == 1.0
+    raw = replace(params, blur_sigma_px=0.0)
+    error = {}
+    for name, p in (("smoothed", params), ("raw", raw)):
+        monte_carlo = render_instant(beamlets, VIEWS, params=p).views
+        exact = render_exact(beamlets, VIEWS, blur_sigma_px=p.blur_sigma_px).views
+        assert monte_carlo.sum() == pytest.approx(exact.sum(), rel=0.02)
+        error[name] = math.sqrt(np.mean((monte_carlo - exact) ** 2)) / exact.max()
+    assert error["smoothed"] < 0.5 * error["raw"], error
 
 
 @pytest.mark.parametrize("instant", [0, 1])
