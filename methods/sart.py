@@ -28,19 +28,28 @@ from bench.projector import ShiftAddProjector
 
 
 @njit(parallel=True, fastmath=False, cache=True)
-def _sart_update(volume, back, rows, cols, lam):  # pragma: no cover - compiled
-    """volume ← max(0, volume + λ·back / (rows[k, j]·cols[k, i])) where the sensitivity is > 0."""
+def _sart_update(volume, back, inv_rows, inv_cols, lam):  # pragma: no cover - compiled
+    """volume ← max(0, volume + λ·back·inv_rows[k, j]·inv_cols[k, i]).
+
+    The reciprocals of the separable sensitivity are 0 where it is 0, which
+    leaves those voxels as they are (the volume is never negative). Products
+    instead of a division per voxel, and no branch in the inner loop, let
+    LLVM vectorise it.
+    """
     nz, ny, nx = volume.shape
     zero = volume.dtype.type(0)
     for k in prange(nz):
         for j in range(ny):
-            r = rows[k, j]
-            if r == 0:
+            g = lam * inv_rows[k, j]
+            if g == 0:
                 continue
             for i in range(nx):
-                s = r * cols[k, i]
-                if s > 0:
-                    volume[k, j, i] = max(zero, volume[k, j, i] + lam * back[k, j, i] / s)
+                volume[k, j, i] = max(zero, volume[k, j, i] + g * back[k, j, i] * inv_cols[k, i])
+
+
+def _reciprocal(a: np.ndarray) -> np.ndarray:
+    """1/a where a > 0, else 0."""
+    return np.divide(1, a, out=np.zeros_like(a), where=a > 0)
 
 
 @dataclass(frozen=True)
@@ -64,13 +73,10 @@ class SART(ClassicalMethod):
     def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
         seen = projector.ones_adjoint > 0
         volume = np.where(seen, uniform_level(projector, images), 0).astype(np.float32)
-        inv_rows = []
-        for n in range(projector.n_views):
-            weight = projector.view_ones_forward(n)
-            inv_rows.append(np.divide(1, weight, out=np.zeros_like(weight), where=weight > 0))
         state = {
-            "inv_ray_weight": inv_rows,
-            "sensitivity": [projector.view_sensitivity(n) for n in range(projector.n_views)],
+            "inv_ray_weight": [_reciprocal(projector.view_ones_forward(n)) for n in range(projector.n_views)],
+            "inv_sensitivity": [tuple(_reciprocal(f) for f in projector.view_sensitivity(n))
+                                for n in range(projector.n_views)],
             "buffer": np.empty(projector.shape, dtype=np.float32),
         }
         return volume, state
@@ -81,6 +87,6 @@ class SART(ClassicalMethod):
         for n in range(projector.n_views):
             residual = (images[n] - projector.forward_view(volume, n)) * state["inv_ray_weight"][n]
             projector.adjoint_view(residual, n, out=buffer)
-            rows, cols = state["sensitivity"][n]
-            _sart_update(volume, buffer, rows, cols, lam)
+            inv_rows, inv_cols = state["inv_sensitivity"][n]
+            _sart_update(volume, buffer, inv_rows, inv_cols, lam)
         return volume
