@@ -184,12 +184,16 @@ def conditions(table: pd.DataFrame, profile: str) -> list[str]:
                      "resolution, 256³, 6 µm), shorter training with signal-weighted ray and depth sampling, and "
                      "a small Fourier network instead of the thesis' 12 × 400 (docs/thesis.md). Its training "
                      "times are not the thesis' 4000 iterations.")
-    images = {(str(params.get("preset", "?")), str(params.get("renderer", "?")))
+    images = {(str(params.get("preset", "?")), str(params.get("renderer", "?")), params.get("blur_sigma_px"))
               for params in map(json.loads, table.get("dataset_params", pd.Series(dtype=str)).dropna().unique())}
-    if any(renderer != "montecarlo" for _, renderer in images):
-        shown = ", ".join(f"preset {p} ({r} renderer)" for p, r in sorted(images))
+    if any(renderer != "montecarlo" for _, renderer, _ in images):
+        shown = ", ".join(f"preset {p} ({r} renderer)" for p, r, _ in sorted(images, key=str))
         notes.append(f"Images: {shown}; the thesis rendered them by Monte Carlo splatting, with its sampling "
                      "noise (--set poiseuille.preset=thesis --set turbulent.preset=thesis reproduces that).")
+    smoothing = sorted({float(s) for _, renderer, s in images if renderer == "montecarlo" and s is not None})
+    if smoothing:
+        notes.append(f"Monte Carlo images smoothed by a Gaussian of σ = {', '.join(f'{s:g}' for s in smoothing)} "
+                     "px: the thesis' generator smooths its images (Appendix 1) but gives no σ (docs/imaging.md).")
     if (table.get("dataset", pd.Series(dtype=str)) == "turbulent").any():
         notes.append("Turbulence: a synthetic divergence-free channel field fitted to the Lee & Moser profiles "
                      "(docs/decisions.md), not the JHTDB channel5200 cutout of the thesis; the thesis' turbulent "

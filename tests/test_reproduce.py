@@ -104,8 +104,11 @@ def test_the_section_html_escapes_and_names_the_differing_conditions():
     assert "binned 2 × 2" in body and "JHTDB" in body and "preset ideal (exact renderer)" in body
     assert "−0.0272" in body or "-0.0272" in body  # t1 SSIM 0.94 against 0.9672
     assert "<script" not in body
-    thesis_images = table.assign(dataset_params=json.dumps({"preset": "thesis", "renderer": "montecarlo"}))
-    assert not any("Monte Carlo" in n for n in reproduce.conditions(thesis_images, "paper"))
+    thesis_images = table.assign(dataset_params=json.dumps({"preset": "thesis", "renderer": "montecarlo",
+                                                            "blur_sigma_px": 1.0}))
+    thesis_notes = reproduce.conditions(thesis_images, "paper")
+    assert not any("Monte Carlo splatting" in n for n in thesis_notes)
+    assert any("σ = 1 px" in n and "gives no σ" in n for n in thesis_notes)
     assert not any("binned" in n for n in reproduce.conditions(thesis_images, "paper"))
 
 
