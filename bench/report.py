@@ -445,6 +445,15 @@ def _value_cell(job: JobView, column: Column, text: str, classes: Sequence[str])
     return Cell(text, tuple(classes))
 
 
+def _time_label(t_s: float) -> str:
+    """An instant in s, ms or µs, whichever keeps it readable (0.1 s; 8.4 µs, not 8.40116e-06 s)."""
+    if t_s == 0 or abs(t_s) >= 0.1:
+        return f"{t_s:g} s"
+    if abs(t_s) >= 1e-4:
+        return f"{t_s * 1e3:.3g} ms"
+    return f"{t_s * 1e6:.3g} µs"
+
+
 def _section(kind: str, anchor: str, title: str, body: str, level: int = 3) -> str:
     return f'<section class="{kind}" id="{anchor}"><h{level}>{_e(title)}</h{level}>{body}</section>'
 
@@ -709,7 +718,7 @@ class Report:
         return _section("cost", anchor, title, self._column_table(jobs, columns) + caption)
 
     def _instant(self, dataset: str, instant: int, t_s: float) -> str:
-        title = f"{dataset}, instant t{instant} = {t_s:g} s"
+        title = f"{dataset}, instant t{instant} = {_time_label(t_s)}"
         anchor = self._anchor(3, "instant", title, dataset, instant)
         jobs = self.jobs_of(dataset)
         return (f'<section class="instant" id="{anchor}"><h3>{_e(title)}</h3>'

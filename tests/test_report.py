@@ -886,3 +886,10 @@ def test_chromium_loads_the_page_without_errors_or_network(report_page, tmp_path
     assert re.search(r'<img alt="Time against quality[^"]*" src="data:image/png;base64,', dom)
     first_screen = picture[:1200]
     assert has_colour(first_screen, "#e3f5e1") and has_colour(first_screen, "#fde0dc")
+
+
+@pytest.mark.parametrize("t_s, label", [(0.0, "0 s"), (0.1, "0.1 s"), (0.00325, "3.25 ms"),
+                                        (8.40116e-06, "8.4 µs")])
+def test_instants_are_labelled_in_readable_units(t_s, label):
+    """The turbulent case's t1 (0.013 δ/U_b) reads 8.4 µs, not 8.40116e-06 s."""
+    assert report._time_label(t_s) == label
