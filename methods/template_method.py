@@ -23,6 +23,14 @@ What the runner expects from a method:
 
 The runner measures wall and CPU time, peak memory and threads around
 ``reconstruct`` and computes every metric; the method only reconstructs.
+
+numba kernels with ``cache=True``: in scripts and notebooks, load the
+plug-in through the registry (``default_registry().get("methods", "<name>")``),
+not ``import methods.<name>``. The registry loads the file under a module
+name of its own, and numba's cache records the module a kernel was compiled
+in: after a direct import the next ``bench`` run fails with
+``ModuleNotFoundError: No module named 'methods'`` while loading the cache
+(delete ``methods/__pycache__/*.nbi`` and ``*.nbc`` if it happened).
 """
 
 from __future__ import annotations
