@@ -163,6 +163,50 @@ def _adjoint_kernel(images, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cove
                                   wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
 
 
+@njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _adjoint_step_kernel(images, iu, wu0, wu1, iv, wv0, wv1, volume, row_scale, col_scale, step):
+    """volume[k, j, i] ← max(0, volume + step·row_scale[k, j]·col_scale[k, i]·(Aᵀy)[k, j, i]).
+
+    The tiles of :func:`_adjoint_kernel`; each back-projected row is built in
+    a row buffer of the task and applied at once, so the back-projection
+    never goes to memory (two passes over the volume fewer than Aᵀy then the
+    step).
+    """
+    n_views, h, w = images.shape
+    nz, ny, nx = volume.shape
+    img = images.reshape(-1)
+    vol = volume.reshape(-1)
+    zero = volume.dtype.type(0)
+    k_blocks = (nz + _SLICE_BLOCK - 1) // _SLICE_BLOCK
+    j_blocks = (ny + _ROW_BLOCK - 1) // _ROW_BLOCK
+    for p in prange(k_blocks * j_blocks):
+        kb = p // j_blocks
+        k0, j0 = kb * _SLICE_BLOCK, (p - kb * j_blocks) * _ROW_BLOCK
+        row = np.empty(nx, dtype=volume.dtype)
+        for k in range(k0, min(nz, k0 + _SLICE_BLOCK)):
+            for j in range(j0, min(ny, j0 + _ROW_BLOCK)):
+                g = step * row_scale[k, j]
+                if g == 0:
+                    continue
+                row[:] = 0
+                for n in range(n_views):
+                    v = j + iv[n, k]
+                    if v < -1 or v >= h:
+                        continue
+                    r = n * h + v
+                    if v == -1:
+                        ra, rb, wa, wb = r + 1, r + 1, zero, wv1[n, k]
+                    elif v == h - 1:
+                        ra, rb, wa, wb = r, r, wv0[n, k], zero
+                    else:
+                        ra, rb, wa, wb = r, r + 1, wv0[n, k], wv1[n, k]
+                    _bilinear_row(row, 0, nx, img, ra * w, rb * w, iu[n, k], w,
+                                  wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
+                d0 = (k * ny + j) * nx
+                for i in range(nx):
+                    vol[d0 + i] = max(zero, vol[d0 + i] + g * row[i] * col_scale[k, i])
+
+
 def _float_array(a: np.ndarray) -> np.ndarray:
     """C-contiguous float32 (float64 kept, for gradient checks)."""
     a = np.asarray(a)
@@ -316,6 +360,24 @@ class ShiftAddProjector:
         """A_nᵀ·y: back-projection of the EI (h, w) of view ``index`` into a volume."""
         image = self._check(image, self.image_shape[1:], "image")
         return self._back_project(image[None], index, self._out(out, image.dtype))
+
+    def adjoint_view_step(self, image: np.ndarray, index: int, volume: np.ndarray, row_scale: np.ndarray,
+                          col_scale: np.ndarray, step: float) -> np.ndarray:
+        """volume ← max(0, volume + step·r·c·A_nᵀ·y) in place and returned, with per-slice factors
+        r = ``row_scale`` (nz, ny) and c = ``col_scale`` (nz, nx): SART's step, fused with the
+        back-projection of view ``index`` (a zero factor leaves the voxel as it is)."""
+        image = self._check(image, self.image_shape[1:], "image")
+        volume = self._out(volume, image.dtype)  # updated in place: C-contiguous, the image's dtype
+        nz, ny, nx = self.shape
+        if row_scale.shape != (nz, ny) or col_scale.shape != (nz, nx):
+            raise BenchError(f"row_scale and col_scale must have shapes {(nz, ny)} and {(nz, nx)}, "
+                             f"not {row_scale.shape} and {col_scale.shape}")
+        rows, cols = row_scale.astype(image.dtype, copy=False), col_scale.astype(image.dtype, copy=False)
+        for k0, k1, sigma in self._bands:
+            blurred = self._blur(image[None], sigma[index : index + 1])
+            _adjoint_step_kernel(blurred, *self._band_taps(image.dtype, index, k0, k1), volume[k0:k1],
+                                 rows[k0:k1], cols[k0:k1], image.dtype.type(step))
+        return volume
 
     def _out(self, out: np.ndarray | None, dtype: np.dtype) -> np.ndarray:
         if out is None:

@@ -7,8 +7,10 @@ Per view block n (Andersen & Kak 1984)::
 Pixels that see no voxel (A_n·1 = 0) and voxels the view does not see
 (A_nᵀ·1 = 0) are left out. The per-view sensitivity A_nᵀ·1 is separable in
 every slice (:meth:`ShiftAddProjector.view_sensitivity`), so it costs no
-volume per view. Start: a uniform volume carrying the measured total
-intensity (0 where no view looks).
+volume per view, and each view's step is fused with its back-projection
+(:meth:`ShiftAddProjector.adjoint_view_step`: A_nᵀ(·) never goes to
+memory). Start: a uniform volume carrying the measured total intensity (0
+where no view looks).
 
 References
 ----------
@@ -21,30 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
 
 from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
 from bench.projector import ShiftAddProjector
-
-
-@njit(parallel=True, fastmath=False, cache=True)
-def _sart_update(volume, back, inv_rows, inv_cols, lam):  # pragma: no cover - compiled
-    """volume ← max(0, volume + λ·back·inv_rows[k, j]·inv_cols[k, i]).
-
-    The reciprocals of the separable sensitivity are 0 where it is 0, which
-    leaves those voxels as they are (the volume is never negative). Products
-    instead of a division per voxel, and no branch in the inner loop, let
-    LLVM vectorise it.
-    """
-    nz, ny, nx = volume.shape
-    zero = volume.dtype.type(0)
-    for k in prange(nz):
-        for j in range(ny):
-            g = lam * inv_rows[k, j]
-            if g == 0:
-                continue
-            for i in range(nx):
-                volume[k, j, i] = max(zero, volume[k, j, i] + g * back[k, j, i] * inv_cols[k, i])
 
 
 def _reciprocal(a: np.ndarray) -> np.ndarray:
@@ -77,16 +58,13 @@ class SART(ClassicalMethod):
             "inv_ray_weight": [_reciprocal(projector.view_ones_forward(n)) for n in range(projector.n_views)],
             "inv_sensitivity": [tuple(_reciprocal(f) for f in projector.view_sensitivity(n))
                                 for n in range(projector.n_views)],
-            "buffer": np.empty(projector.shape, dtype=np.float32),
         }
         return volume, state
 
     def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: dict) -> np.ndarray:
-        buffer = state["buffer"]
         lam = np.float32(self.params.relaxation)
         for n in range(projector.n_views):
             residual = (images[n] - projector.forward_view(volume, n)) * state["inv_ray_weight"][n]
-            projector.adjoint_view(residual, n, out=buffer)
             inv_rows, inv_cols = state["inv_sensitivity"][n]
-            _sart_update(volume, buffer, inv_rows, inv_cols, lam)
+            projector.adjoint_view_step(residual, n, volume, inv_rows, inv_cols, lam)
         return volume

@@ -168,6 +168,29 @@ def test_sensitivities_equal_the_operator_applied_to_ones(psf):
     assert not p.ones_adjoint.flags.writeable
 
 
+@pytest.mark.parametrize("psf", ["none", "constant", "depth"])
+def test_the_fused_step_equals_back_projection_then_step(psf):
+    """adjoint_view_step = max(0, x + λ·r·c·A_nᵀy) in place, with zero factors leaving voxels, PSF bands too."""
+    geometry, nz, _ = CASES["b8-5views"]
+    sigma = {"none": 0.0, "constant": 1.3,
+             "depth": np.linspace(0.2, 2.0, len(geometry.used_views) * nz).reshape(len(geometry.used_views), nz)}[psf]
+    p = ShiftAddProjector(geometry, nz, psf_sigma_px=sigma)
+    rng = np.random.default_rng(3)
+    for n in (0, p.n_views - 1):
+        image = rng.normal(size=p.image_shape[1:]).astype(np.float32)
+        volume = rng.random(p.shape, dtype=np.float32)
+        rows = rng.random(p.shape[:2], dtype=np.float32) * (rng.random(p.shape[:2]) > 0.2)
+        cols = rng.random((nz, p.shape[2]), dtype=np.float32)
+        expected = np.maximum(0, volume + 0.7 * rows[:, :, None] * cols[:, None, :] * p.adjoint_view(image, n))
+        out = p.adjoint_view_step(image, n, volume, rows, cols, 0.7)
+        assert out is volume
+        np.testing.assert_allclose(volume, expected, rtol=1e-5, atol=1e-6)
+    with pytest.raises(BenchError, match="C-contiguous float32"):
+        p.adjoint_view_step(image, 0, volume.astype(np.float64), rows, cols, 0.7)
+    with pytest.raises(BenchError, match="row_scale and col_scale must have shapes"):
+        p.adjoint_view_step(image, 0, volume, rows[:-1], cols, 0.7)
+
+
 def test_torch_wrapper_gradient():
     p = ShiftAddProjector(BASE.binned(8).subset([1, 10]), 3)
     volume = torch.rand(p.shape, dtype=torch.float64, requires_grad=True)
