@@ -126,6 +126,17 @@ def _forward_kernel(volume, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cove
                                   wa * wu1[n, k], wa * wu0[n, k], wb * wu1[n, k], wb * wu0[n, k])
 
 
+@njit(inline="always", cache=True)
+def _adjoint_rows(r, v, h, w0, w1, zero):  # pragma: no cover - compiled
+    """Image rows (ra, rb) and weights (wa, wb) of the y-taps of image row v = r − n·h (v ∈ −1 … h − 1):
+    a tap that falls off the image gets weight 0 on a row that exists."""
+    if v == -1:
+        return r + 1, r + 1, zero, w1
+    if v == h - 1:
+        return r, r, w0, zero
+    return r, r + 1, w0, w1
+
+
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _adjoint_kernel(images, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cover - compiled
     """out[k, j, i] = Σ_n Σ_taps w · images[n, j + iv + ty, i + iu + tx].
@@ -152,13 +163,7 @@ def _adjoint_kernel(images, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cove
                     v = j + iv[n, k]  # tap ty = 0 reads image row v, ty = 1 row v + 1
                     if v < -1 or v >= h:
                         continue
-                    r = n * h + v
-                    if v == -1:
-                        ra, rb, wa, wb = r + 1, r + 1, zero, wv1[n, k]
-                    elif v == h - 1:
-                        ra, rb, wa, wb = r, r, wv0[n, k], zero
-                    else:
-                        ra, rb, wa, wb = r, r + 1, wv0[n, k], wv1[n, k]
+                    ra, rb, wa, wb = _adjoint_rows(n * h + v, v, h, wv0[n, k], wv1[n, k], zero)
                     _bilinear_row(vol, d0, nx, img, ra * w, rb * w, iu[n, k], w,
                                   wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
 
@@ -193,13 +198,7 @@ def _adjoint_step_kernel(images, iu, wu0, wu1, iv, wv0, wv1, volume, row_scale, 
                     v = j + iv[n, k]
                     if v < -1 or v >= h:
                         continue
-                    r = n * h + v
-                    if v == -1:
-                        ra, rb, wa, wb = r + 1, r + 1, zero, wv1[n, k]
-                    elif v == h - 1:
-                        ra, rb, wa, wb = r, r, wv0[n, k], zero
-                    else:
-                        ra, rb, wa, wb = r, r + 1, wv0[n, k], wv1[n, k]
+                    ra, rb, wa, wb = _adjoint_rows(n * h + v, v, h, wv0[n, k], wv1[n, k], zero)
                     _bilinear_row(row, 0, nx, img, ra * w, rb * w, iu[n, k], w,
                                   wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
                 d0 = (k * ny + j) * nx
