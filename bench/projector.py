@@ -364,7 +364,7 @@ class ShiftAddProjector:
                           col_scale: np.ndarray, step: float) -> np.ndarray:
         """volume ← max(0, volume + step·r·c·A_nᵀ·y) in place and returned, with per-slice factors
         r = ``row_scale`` (nz, ny) and c = ``col_scale`` (nz, nx): SART's step, fused with the
-        back-projection of view ``index`` (a zero factor leaves the voxel as it is)."""
+        back-projection of view ``index`` (a zero factor leaves a non-negative voxel as it is)."""
         image = self._check(image, self.image_shape[1:], "image")
         volume = self._out(volume, image.dtype)  # updated in place: C-contiguous, the image's dtype
         nz, ny, nx = self.shape
