@@ -114,6 +114,12 @@ def uniform_level(projector: ShiftAddProjector, images: np.ndarray) -> float:
     return float(images.sum(dtype=np.float64)) / seen if seen > 0 else 0.0
 
 
+def reciprocal(a: np.ndarray) -> np.ndarray:
+    """1/a where a > 0, else 0, as float32: the inverse sensitivities and ray weights of SART and RLD."""
+    a = np.asarray(a, dtype=np.float32)
+    return np.divide(1, a, out=np.zeros(a.shape, dtype=np.float32), where=a > 0)
+
+
 class ClassicalMethod(Method):
     """A voxel method iterating on the shift-and-add projector; subclasses define the update."""
 

@@ -126,15 +126,37 @@ def _forward_kernel(volume, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cove
                                   wa * wu1[n, k], wa * wu0[n, k], wb * wu1[n, k], wb * wu0[n, k])
 
 
+@njit(inline="always", fastmath=_FASTMATH, cache=True)
+def _back_project_row(dst, d0, img, h, w, nx, j, k, iu, wu0, wu1, iv, wv0, wv1):  # pragma: no cover - compiled
+    """dst[d0 : d0 + nx] += row j of slice k of Aᵀy, over every view of ``img`` (the flat images, h × w each)."""
+    zero = dst.dtype.type(0)
+    for n in range(iu.shape[0]):
+        v = j + iv[n, k]  # tap ty = 0 reads image row v, ty = 1 row v + 1
+        if v < -1 or v >= h:
+            continue
+        r = n * h + v
+        if v == -1:  # a tap that falls off the image gets weight 0 on a row that exists
+            ra, rb, wa, wb = r + 1, r + 1, zero, wv1[n, k]
+        elif v == h - 1:
+            ra, rb, wa, wb = r, r, wv0[n, k], zero
+        else:
+            ra, rb, wa, wb = r, r + 1, wv0[n, k], wv1[n, k]
+        _bilinear_row(dst, d0, nx, img, ra * w, rb * w, iu[n, k], w,
+                      wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
+
+
 @njit(inline="always", cache=True)
-def _adjoint_rows(r, v, h, w0, w1, zero):  # pragma: no cover - compiled
-    """Image rows (ra, rb) and weights (wa, wb) of the y-taps of image row v = r − n·h (v ∈ −1 … h − 1):
-    a tap that falls off the image gets weight 0 on a row that exists."""
-    if v == -1:
-        return r + 1, r + 1, zero, w1
-    if v == h - 1:
-        return r, r, w0, zero
-    return r, r + 1, w0, w1
+def _tile(p, nz, ny):  # pragma: no cover - compiled
+    """Slices k0 … k1 − 1 and rows j0 … j1 − 1 of adjoint tile p (``_SLICE_BLOCK`` × ``_ROW_BLOCK``)."""
+    j_blocks = (ny + _ROW_BLOCK - 1) // _ROW_BLOCK
+    kb = p // j_blocks
+    k0, j0 = kb * _SLICE_BLOCK, (p - kb * j_blocks) * _ROW_BLOCK
+    return k0, min(nz, k0 + _SLICE_BLOCK), j0, min(ny, j0 + _ROW_BLOCK)
+
+
+@njit(inline="always", cache=True)
+def _tile_count(nz, ny):  # pragma: no cover - compiled
+    return ((nz + _SLICE_BLOCK - 1) // _SLICE_BLOCK) * ((ny + _ROW_BLOCK - 1) // _ROW_BLOCK)
 
 
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
@@ -145,27 +167,17 @@ def _adjoint_kernel(images, iu, wu0, wu1, iv, wv0, wv1, out):  # pragma: no cove
     task owns its rows); the image rows a tile reads shift by a fraction of a
     pixel per slice, so they stay in cache for all its rows.
     """
-    n_views, h, w = images.shape
+    _, h, w = images.shape
     nz, ny, nx = out.shape
     img = images.reshape(-1)
     vol = out.reshape(-1)
-    zero = out.dtype.type(0)
-    k_blocks = (nz + _SLICE_BLOCK - 1) // _SLICE_BLOCK
-    j_blocks = (ny + _ROW_BLOCK - 1) // _ROW_BLOCK
-    for p in prange(k_blocks * j_blocks):
-        kb = p // j_blocks
-        k0, j0 = kb * _SLICE_BLOCK, (p - kb * j_blocks) * _ROW_BLOCK
-        for k in range(k0, min(nz, k0 + _SLICE_BLOCK)):
-            for j in range(j0, min(ny, j0 + _ROW_BLOCK)):
+    for p in prange(_tile_count(nz, ny)):
+        k0, k1, j0, j1 = _tile(p, nz, ny)
+        for k in range(k0, k1):
+            for j in range(j0, j1):
                 d0 = (k * ny + j) * nx
                 vol[d0 : d0 + nx] = 0
-                for n in range(n_views):
-                    v = j + iv[n, k]  # tap ty = 0 reads image row v, ty = 1 row v + 1
-                    if v < -1 or v >= h:
-                        continue
-                    ra, rb, wa, wb = _adjoint_rows(n * h + v, v, h, wv0[n, k], wv1[n, k], zero)
-                    _bilinear_row(vol, d0, nx, img, ra * w, rb * w, iu[n, k], w,
-                                  wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
+                _back_project_row(vol, d0, img, h, w, nx, j, k, iu, wu0, wu1, iv, wv0, wv1)
 
 
 @njit(parallel=True, fastmath=_FASTMATH, cache=True)
@@ -177,30 +189,21 @@ def _adjoint_step_kernel(images, iu, wu0, wu1, iv, wv0, wv1, volume, row_scale, 
     never goes to memory (two passes over the volume fewer than Aᵀy then the
     step).
     """
-    n_views, h, w = images.shape
+    _, h, w = images.shape
     nz, ny, nx = volume.shape
     img = images.reshape(-1)
     vol = volume.reshape(-1)
     zero = volume.dtype.type(0)
-    k_blocks = (nz + _SLICE_BLOCK - 1) // _SLICE_BLOCK
-    j_blocks = (ny + _ROW_BLOCK - 1) // _ROW_BLOCK
-    for p in prange(k_blocks * j_blocks):
-        kb = p // j_blocks
-        k0, j0 = kb * _SLICE_BLOCK, (p - kb * j_blocks) * _ROW_BLOCK
+    for p in prange(_tile_count(nz, ny)):
+        k0, k1, j0, j1 = _tile(p, nz, ny)
         row = np.empty(nx, dtype=volume.dtype)
-        for k in range(k0, min(nz, k0 + _SLICE_BLOCK)):
-            for j in range(j0, min(ny, j0 + _ROW_BLOCK)):
+        for k in range(k0, k1):
+            for j in range(j0, j1):
                 g = step * row_scale[k, j]
                 if g == 0:
                     continue
                 row[:] = 0
-                for n in range(n_views):
-                    v = j + iv[n, k]
-                    if v < -1 or v >= h:
-                        continue
-                    ra, rb, wa, wb = _adjoint_rows(n * h + v, v, h, wv0[n, k], wv1[n, k], zero)
-                    _bilinear_row(row, 0, nx, img, ra * w, rb * w, iu[n, k], w,
-                                  wa * wu0[n, k], wa * wu1[n, k], wb * wu0[n, k], wb * wu1[n, k])
+                _back_project_row(row, 0, img, h, w, nx, j, k, iu, wu0, wu1, iv, wv0, wv1)
                 d0 = (k * ny + j) * nx
                 for i in range(nx):
                     vol[d0 + i] = max(zero, vol[d0 + i] + g * row[i] * col_scale[k, i])

@@ -2,7 +2,8 @@
 
 A plain script for figures and docs (not part of the test suite)::
 
-    .venv/bin/python benchmarks/neural_timing.py [--iterations 10] [--fourier-iterations 3] [--rays 2048 --samples 64]
+    .venv/bin/python benchmarks/neural_timing.py [--iterations 10] [--fourier-iterations 3] \
+        [--rays 2048 --samples 64]
 
 Each iteration is :func:`bench.neural.train.training_step` at the thesis
 sizes unless ``--rays`` / ``--samples`` say otherwise: 2048 rays × 64 samples (Table 3.1), the ``paper`` networks (hash:
@@ -19,17 +20,16 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
-import time
 
 import numpy as np
 import torch
 
 from bench.geometry import FIMicGeometry
-from bench.neural.field import CPU_ACTIVATION_BYTES, seeded_field
+from bench.neural.field import seeded_field
 from bench.neural.train import TrainingData, make_optimizer, training_step
 from bench.problem import EvalGrid, Problem
 from bench.registry import default_registry
+from projector_timing import timings  # benchmarks/, the script's own folder
 
 RAYS = 2048  # Table 3.1
 SAMPLES = 64  # Table 3.1
@@ -43,41 +43,31 @@ def timing_problem(binning: int = 4) -> Problem:
     return Problem("timing", geometry, images, np.array([0.0, 0.1]), EvalGrid((16, 16, 16)))
 
 
+def paper_field(method: str, overrides: dict, bounds_um) -> tuple:
+    """(params, seeded field) of ``method``'s paper network with ``overrides``."""
+    cls = default_registry().get("methods", method)
+    instance = cls(cls.make_params("paper", overrides))
+    p = instance.params
+    return p, seeded_field(instance.encoding()[0], p.depth, p.width, bounds_um, p.seed)
+
+
 def seconds_per_iteration(method: str, overrides: dict, problem: Problem, iterations: int,
                           rays: int = RAYS, samples: int = SAMPLES) -> float:
     """Median wall time of ``iterations`` training steps of ``method``'s paper network."""
-    cls = default_registry().get("methods", method)
-    instance = cls(cls.make_params("paper", {"rays": rays, "samples": samples, **overrides}))
-    p = instance.params
-    make_encoding, _ = instance.encoding()
-    field = seeded_field(make_encoding, p.depth, p.width, problem.eval_grid.bounds_um, p.seed)
+    p, field = paper_field(method, {"rays": rays, "samples": samples, **overrides}, problem.eval_grid.bounds_um)
     data = TrainingData.from_problem(problem, torch.device("cpu"))
     field.set_output_level(float(data.targets.mean()))
     optimizer = make_optimizer(field, p.learning_rate)
     generator = torch.Generator().manual_seed(p.seed)
-    times = []
-    for _ in range(iterations + 1):
-        start = time.perf_counter()
-        training_step(field, optimizer, data, p.rays, p.samples, generator)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times[1:])
+    return timings(lambda: training_step(field, optimizer, data, p.rays, p.samples, generator), iterations)[1]
 
 
 def mlp_seconds(rays: int, samples: int, iterations: int) -> float:
     """Median wall time of forward + backward through the paper hash MLP alone (no encoding, no rendering):
     the part of an iteration that the encoding kernels cannot remove."""
-    cls = default_registry().get("methods", "hash")
-    instance = cls(cls.make_params("paper", {"implementation": "fast"}))
-    p = instance.params
-    field = seeded_field(instance.encoding()[0], p.depth, p.width, ((0, 1),) * 3, p.seed)
+    _, field = paper_field("hash", {"implementation": "fast"}, ((0, 1),) * 3)
     inputs = torch.rand(rays * samples, field.encoding.n_output_dims + 1)
-    chunk = max(1024, CPU_ACTIVATION_BYTES // (4 * p.width))  # as NeuralField.forward chunks on the CPU
-    times = []
-    for _ in range(iterations + 1):
-        start = time.perf_counter()
-        torch.cat([field.network(part) for part in inputs.split(chunk)]).sum().backward()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times[1:])
+    return timings(lambda: field.run_network(inputs).sum().backward(), iterations)[1]
 
 
 def main() -> None:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
+from bench.classical import ClassicalMethod, ClassicalParams, reciprocal, uniform_level
 from bench.errors import ParameterError
 from bench.optics import psf_sigma_px
 from bench.problem import Problem
@@ -90,8 +90,8 @@ class RLD(ClassicalMethod):
     def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
         sensitivity = projector.ones_adjoint
         volume = np.where(sensitivity > 0, uniform_level(projector, images), 0).astype(np.float32)
-        inv = np.divide(1, sensitivity, out=np.zeros(projector.shape, dtype=np.float32), where=sensitivity > 0)
-        return volume, {"inv_sensitivity": inv, "buffer": np.empty(projector.shape, dtype=np.float32)}
+        buffer = np.empty(projector.shape, dtype=np.float32)
+        return volume, {"inv_sensitivity": reciprocal(sensitivity), "buffer": buffer}
 
     def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: dict) -> np.ndarray:
         estimate = projector.forward(volume)

@@ -24,13 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
+from bench.classical import ClassicalMethod, ClassicalParams, reciprocal, uniform_level
 from bench.projector import ShiftAddProjector
-
-
-def _reciprocal(a: np.ndarray) -> np.ndarray:
-    """1/a where a > 0, else 0."""
-    return np.divide(1, a, out=np.zeros_like(a), where=a > 0)
 
 
 @dataclass(frozen=True)
@@ -55,8 +50,8 @@ class SART(ClassicalMethod):
         seen = projector.ones_adjoint > 0
         volume = np.where(seen, uniform_level(projector, images), 0).astype(np.float32)
         state = {
-            "inv_ray_weight": [_reciprocal(projector.view_ones_forward(n)) for n in range(projector.n_views)],
-            "inv_sensitivity": [tuple(_reciprocal(f) for f in projector.view_sensitivity(n))
+            "inv_ray_weight": [reciprocal(projector.view_ones_forward(n)) for n in range(projector.n_views)],
+            "inv_sensitivity": [tuple(reciprocal(f) for f in projector.view_sensitivity(n))
                                 for n in range(projector.n_views)],
         }
         return volume, state

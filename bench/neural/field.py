@@ -75,14 +75,16 @@ class NeuralField(nn.Module):
     def forward(self, points_um: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         features = self.encoding(self.normalise(points_um))
         hidden = torch.cat([features, t[:, None].to(features.dtype)], dim=-1)
-        if hidden.device.type == "cpu":
-            # Activations of at most 8 MiB per layer: glibc serves larger blocks by mmap and
-            # page-faults them in on every call (2× slower MLP at 131 072 × 64, measured).
-            chunk = max(1024, CPU_ACTIVATION_BYTES // (4 * self.width))
-            out = torch.cat([self.network(part) for part in hidden.split(chunk)])
-        else:
-            out = self.network(hidden)
-        return F.softplus(out[:, 0]) / self.size_um[2]
+        return F.softplus(self.run_network(hidden)[:, 0]) / self.size_um[2]
+
+    def run_network(self, hidden: torch.Tensor) -> torch.Tensor:
+        """The MLP on encoded inputs (N, n_inputs) → (N, 1)."""
+        if hidden.device.type != "cpu":
+            return self.network(hidden)
+        # Activations of at most 8 MiB per layer: glibc serves larger blocks by mmap and
+        # page-faults them in on every call (2× slower MLP at 131 072 × 64, measured).
+        chunk = max(1024, CPU_ACTIVATION_BYTES // (4 * self.width))
+        return torch.cat([self.network(part) for part in hidden.split(chunk)])
 
 
 def seeded_field(
