@@ -1,6 +1,6 @@
 """Command line: ``python -m bench {geometry,datasets,list,run,sweep,report,reproduce,timeit}``.
 
-Usage errors (:class:`bench.errors.BenchError`), unwritable outputs included, print one line and exit 2.
+Usage errors (:class:`bench.core.errors.BenchError`), unwritable outputs included, print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import os
 import sys
 from pathlib import Path
 
-from bench.errors import BenchError
-from bench.presets import COMMAND_LINE_PRESET
+from bench.core.errors import BenchError
+from bench.simulation.presets import COMMAND_LINE_PRESET
 
 DATA_ROOT = Path(os.environ.get("FIMIC_BENCH_DATA", "data"))
 RESULTS_ROOT = Path(os.environ.get("FIMIC_BENCH_RESULTS", "results"))
@@ -23,8 +23,8 @@ CALIBRATION_HELP = ("calibration CSV (python -m bench geometry --write FILE make
 
 
 def _geometry(args: argparse.Namespace) -> int:
-    from bench.files import writable_file
-    from bench.geometry import FIMicGeometry
+    from bench.core.files import writable_file
+    from bench.core.geometry import FIMicGeometry
 
     if args.write:
         writable_file(args.write, "calibration file", "choose another path with --write FILE")
@@ -42,14 +42,14 @@ def _geometry(args: argparse.Namespace) -> int:
 
 
 def _datasets(args: argparse.Namespace) -> int:
-    from bench import dataset_store
+    from bench.store import datasets as dataset_store
 
     if args.datasets_command == "list":
         return dataset_store.cli_list(root=args.root)
     if args.datasets_command == "verify":
         return dataset_store.cli_verify(args.name, root=args.root)
     if args.datasets_command == "import":
-        from bench.recording import cli_import
+        from bench.store.recording import cli_import
 
         return cli_import(args)
     return dataset_store.cli_build(args.name, root=args.out, assignments=args.set or [], profile=args.profile,
@@ -57,14 +57,14 @@ def _datasets(args: argparse.Namespace) -> int:
 
 
 def _list(args: argparse.Namespace) -> int:
-    from bench import registry
+    from bench.core import registry
 
     return registry.cli_list()
 
 
 def _then_report(code: int, run_dir: Path, args: argparse.Namespace) -> int:
     if args.report:
-        from bench import report
+        from bench.report import page as report
 
         _writable_report(report.default_report_path(run_dir))
         report.cli_report(str(run_dir), results_root=Path(args.out), out=None, progress=not args.quiet)
@@ -72,39 +72,40 @@ def _then_report(code: int, run_dir: Path, args: argparse.Namespace) -> int:
 
 
 def _writable_report(path: Path) -> None:
-    from bench.files import writable_file
+    from bench.core.files import writable_file
 
     writable_file(path, "report file", "choose another with 'report --out FILE' (or set $FIMIC_BENCH_REPORTS)")
 
 
 def _run(args: argparse.Namespace) -> int:
-    from bench import runner
+    from bench.run import runner
 
     return _then_report(*runner.cli_run(args), args)
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from bench import sweep
+    from bench.run import sweep
 
     return _then_report(*sweep.cli_sweep(args), args)
 
 
 def _report(args: argparse.Namespace) -> int:
-    from bench import report
+    from bench.report import page as report
+    from bench.store.reader import find_run
 
     _writable_report(args.out if args.out is not None else report.default_report_path(
-        report.find_run(args.run, args.results)))
+        find_run(args.run, args.results)))
     return report.cli_report(args.run, results_root=args.results, out=args.out)
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from bench import reproduce
+    from bench.run import reproduce
 
     return reproduce.cli_reproduce(args)
 
 
 def _timeit(args: argparse.Namespace) -> int:
-    from bench import timing
+    from bench.run import timing
 
     return timing.cli_timeit(args)
 
@@ -139,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     v = dsub.add_parser("verify", help="check every file of built entries against its recorded content hash")
     v.add_argument("name", nargs="?", help="an entry (folder name or path) or a dataset plug-in (default: all)")
     v.add_argument("--root", type=Path, default=DATA_ROOT, help=f"dataset cache folder (default {DATA_ROOT})")
-    from bench.recording import add_import_parser
+    from bench.store.recording import add_import_parser
 
     add_import_parser(dsub, DATA_ROOT)
     p.set_defaults(func=_datasets)

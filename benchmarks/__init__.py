@@ -12,12 +12,12 @@ from functools import lru_cache
 
 import numpy as np
 
-from bench.flows import advect
-from bench.geometry import FIMicGeometry
-from bench.problem import Problem
-from bench.registry import default_registry
-from bench.synthesis import ground_truth, render_instant
-from bench.truth import Truth
+from bench.simulation.flows import advect
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import Problem
+from bench.core.registry import default_registry
+from bench.simulation.synthesis import ground_truth, render_instant
+from bench.core.truth import Truth
 
 POINTS_PER_BEAMLET = 10_000  # one Monte Carlo batch per instant
 
@@ -31,7 +31,7 @@ def poiseuille_problem(binning: int = 8, grid: int = 32) -> Problem:
 def poiseuille_case(binning: int = 8, grid: int = 32) -> tuple[Problem, Truth]:
     """The ``poiseuille`` dataset (t = 0 and 0.1 s) rendered in memory: EIs binned ``binning``×, truth on ``grid``³.
 
-    The same rendering and ground truth as :func:`bench.dataset_store.write_synthetic`,
+    The same rendering and ground truth as :func:`bench.store.datasets.write_synthetic`,
     with a single batch of points per beamlet and without the 16-bit files.
     """
     dataset = default_registry().get("datasets", "poiseuille")

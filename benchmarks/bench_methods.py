@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.registry import default_registry
+from bench.core.registry import default_registry
 
 from benchmarks import poiseuille_problem
 

@@ -7,7 +7,7 @@ import torch
 from bench.neural.field import seeded_field
 from bench.neural.hash_encoding import make_hash_encoding, tcnn_available
 from bench.neural.train import ADAM_BETAS, ADAM_EPS, TrainingData, render_pixels
-from bench.registry import default_registry
+from bench.core.registry import default_registry
 
 from benchmarks import poiseuille_problem
 

@@ -1,12 +1,12 @@
-"""Shift-and-add projector: forward A·x and adjoint Aᵀ·y of all 19 views (DESIGN.md §4)."""
+"""Shift-and-add projector: forward A·x and adjoint Aᵀ·y of all 19 views (docs/architecture.md §4)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from bench.beamlets import BeamletArray
-from bench.geometry import FIMicGeometry
-from bench.projector import ShiftAddProjector
+from bench.simulation.beamlets import BeamletArray
+from bench.core.geometry import FIMicGeometry
+from bench.recon.projector import ShiftAddProjector
 
 
 class ShiftAddProjection:

@@ -4,13 +4,13 @@
 px) and a 32³ eval grid; every registered method runs its quick profile, the
 neural fields shortened to 150 iterations of 512 rays × 32 samples (hash: a
 2¹⁵ table) to stay within the asv timeout. The figures are the engine's
-(bench.evaluation, every metric plug-in): the beamlet-mask NRMSE at t = 0.1 s
+(bench.scoring.evaluation, every metric plug-in): the beamlet-mask NRMSE at t = 0.1 s
 and the velocity RMS error. A rise flags a change that made a method worse.
 
 ``TimeToQuality``: at quick size (EIs binned 4×, 64³ eval grid) each
 classical and neural method runs its unchanged quick profile, scored by the
 engine at the profile's cadence; the figures are the wall seconds
-(:mod:`bench.time_to_quality`, scoring excluded) at which the velocity error
+(:mod:`bench.scoring.time_to_quality`, scoring excluded) at which the velocity error
 first falls to 5 % and 2 % of u_max and the beamlet-mask NRMSE to 0.06, NaN
 (shown n/a) when the profile never gets there. Wall time depends on the
 machine's load: compare runs made under the same conditions.
@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import math
 
-from bench.evaluation import Evaluator, Monitor
-from bench.registry import default_registry
-from bench import time_to_quality as reached_at  # a module: asv would take a time_* function for a benchmark
+from bench.scoring.evaluation import Evaluator, Monitor
+from bench.core.registry import default_registry
+from bench.scoring import time_to_quality as reached_at  # a module: asv would take a time_* function for a benchmark
 
 from benchmarks import poiseuille_case
 

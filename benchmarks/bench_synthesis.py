@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from bench.geometry import FIMicGeometry
-from bench.registry import default_registry
-from bench.synthesis import ground_truth, render_instant
+from bench.core.geometry import FIMicGeometry
+from bench.core.registry import default_registry
+from bench.simulation.synthesis import ground_truth, render_instant
 
 
 class PoiseuilleSynthesis:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from bench.velocity import beamlet_displacements
+from bench.scoring.velocity import beamlet_displacements
 
 from benchmarks import poiseuille_case
 

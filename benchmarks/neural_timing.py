@@ -24,11 +24,11 @@ import platform
 import numpy as np
 import torch
 
-from bench.geometry import FIMicGeometry
+from bench.core.geometry import FIMicGeometry
 from bench.neural.field import seeded_field
 from bench.neural.train import TrainingData, make_optimizer, training_step
-from bench.problem import EvalGrid, Problem
-from bench.registry import default_registry
+from bench.core.problem import EvalGrid, Problem
+from bench.core.registry import default_registry
 from projector_timing import timings  # benchmarks/, the script's own folder
 
 RAYS = 2048  # Table 3.1

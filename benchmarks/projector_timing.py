@@ -14,7 +14,7 @@ system matrix is built from the same bilinear weights. The bandwidth bound
 is the time to read the input once and write the output once at the
 bandwidth of a large numpy copy.
 
-``--baseline REV`` also times the kernels of ``bench/projector.py`` at git
+``--baseline REV`` also times the kernels of ``bench/recon/projector.py`` at git
 revision REV in the same process (rows ``numba REV``), so old and new are
 measured under the same load. ``--layers`` runs the whole table once per
 numba threading layer, each in its own process (a process has one layer),
@@ -40,11 +40,11 @@ import numba
 import numpy as np
 import pandas as pd
 
-from bench.classical import isotropic_nz
-from bench.geometry import EI_SIZE_PX, FIMicGeometry
-from bench.projector import ShiftAddProjector
-from bench.registry import default_registry
-from bench.resources import load_average, threading_layer
+from bench.recon.classical import isotropic_nz
+from bench.core.geometry import EI_SIZE_PX, FIMicGeometry
+from bench.recon.projector import ShiftAddProjector
+from bench.core.registry import default_registry
+from bench.core.resources import load_average, threading_layer
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -77,8 +77,8 @@ def copy_bandwidth(n_bytes: int = 1 << 29, repeats: int = 5) -> float:
 
 
 def baseline_module(revision: str) -> ModuleType:
-    """``bench/projector.py`` as it was at git ``revision``, imported as a module of its own."""
-    source = subprocess.run(["git", "show", f"{revision}:bench/projector.py"], cwd=ROOT, check=True,
+    """``bench/recon/projector.py`` as it was at git ``revision``, imported as a module of its own."""
+    source = subprocess.run(["git", "show", f"{revision}:bench/recon/projector.py"], cwd=ROOT, check=True,
                             capture_output=True, text=True).stdout
     folder = Path(tempfile.mkdtemp(prefix="projector-baseline-"))
     path = folder / "projector_baseline.py"
@@ -203,7 +203,7 @@ def main() -> None:
     parser.add_argument("--skip-paper", action="store_true", help="skip the 454² × 532 paper-size rows")
     parser.add_argument("--skip-iterations", action="store_true", help="skip the classical iteration table")
     parser.add_argument("--baseline", action="append", default=[], metavar="REV",
-                        help="also time bench/projector.py of this git revision (repeatable)")
+                        help="also time bench/recon/projector.py of this git revision (repeatable)")
     parser.add_argument("--layers", default="", help="comma-separated numba threading layers, one process each")
     parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # a child of --layers
     args = parser.parse_args()

@@ -6,10 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.dataset_store import write_synthetic
-from bench.flows import PoiseuilleFlow
-from bench.plugins import Dataset
-from bench.synthesis import SynthesisParams, SyntheticCase
+from bench.store.datasets import write_synthetic
+from bench.simulation.flows import PoiseuilleFlow
+from bench.core.plugins import Dataset
+from bench.simulation.synthesis import SynthesisParams, SyntheticCase
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 The experiment (thesis §5.1, Huck et al.) tagged a 3 × 2 grid of beamlets
 near the wall of an impinging jet and imaged it again Δt = 200 µs later.
 Here the flow near the stagnation point is Homann's exact solution
-(:class:`bench.flows.StagnationFlow`) with the wall at the lower z face and
+(:class:`bench.simulation.flows.StagnationFlow`) with the wall at the lower z face and
 the jet axis on the optical axis: the beamlets spread radially (u_r = a·r·f′)
 and are pushed towards the wall (u_z = −2√(aν)·f), so they deform in 3D.
 
@@ -21,10 +21,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.dataset_store import write_synthetic
-from bench.flows import StagnationFlow
-from bench.plugins import Dataset
-from bench.synthesis import SynthesisParams, SyntheticCase
+from bench.store.datasets import write_synthetic
+from bench.simulation.flows import StagnationFlow
+from bench.core.plugins import Dataset
+from bench.simulation.synthesis import SynthesisParams, SyntheticCase
 
 
 @dataclass(frozen=True)

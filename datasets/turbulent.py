@@ -2,7 +2,7 @@
 
 The thesis advected the beamlets through JHTDB channel5200; offline, a
 synthetic solenoidal field with the Lee & Moser mean, rms and shear-stress
-profiles stands in for it (:class:`bench.flows.SyntheticChannelFlow`). Set
+profiles stands in for it (:class:`bench.simulation.channel_turbulence.SyntheticChannelFlow`). Set
 ``velocity_file`` to a gridded cutout (.npz/.h5: x, y, z in µm, u, v, w in
 µm/s on [z, y, x]; x streamwise, y spanwise, z wall-normal with the wall at
 ``wall_z_um``) to use real DNS data instead.
@@ -17,10 +17,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.dataset_store import write_synthetic
-from bench.flows import Flow, GriddedFlow, SyntheticChannelFlow
-from bench.plugins import Dataset
-from bench.synthesis import SynthesisParams, SyntheticCase
+from bench.store.datasets import write_synthetic
+from bench.simulation.channel_turbulence import SyntheticChannelFlow
+from bench.simulation.flows import Flow, GriddedFlow
+from bench.core.plugins import Dataset
+from bench.simulation.synthesis import SynthesisParams, SyntheticCase
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
-"""Baseline: normalised unweighted back-projection of all views (the floor; bench/baselines.py)."""
+"""Baseline: normalised unweighted back-projection of all views (the floor; bench/recon/baselines.py)."""
 
-from bench.baselines import BackProjectionBase
+from bench.recon.baselines import BackProjectionBase
 
 
 class BackProjection(BackProjectionBase):

@@ -1,6 +1,6 @@
-"""Baseline: a constant volume carrying the measured mean intensity (bench/baselines.py)."""
+"""Baseline: a constant volume carrying the measured mean intensity (bench/recon/baselines.py)."""
 
-from bench.baselines import ConstantBase
+from bench.recon.baselines import ConstantBase
 
 
 class Constant(ConstantBase):

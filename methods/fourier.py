@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-from bench.errors import ParameterError
+from bench.core.errors import ParameterError
 from bench.neural.fourier_encoding import FourierEncoding
 from bench.neural.method import FieldParams, NeuralMethod
 

@@ -20,7 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-from bench.neural.hash_encoding import HashGridLayout, check_implementation, make_hash_encoding, resolve_implementation
+from bench.neural.hash_encoding import check_implementation, make_hash_encoding, resolve_implementation
+from bench.neural.hash_grid import HashGridLayout
 from bench.neural.method import FieldParams, NeuralMethod
 
 

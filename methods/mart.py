@@ -24,8 +24,8 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from bench.classical import ClassicalMethod, ClassicalParams, uniform_level
-from bench.projector import ShiftAddProjector
+from bench.recon.classical import ClassicalMethod, ClassicalParams, uniform_level
+from bench.recon.projector import ShiftAddProjector
 
 _EPS_OF_PEAK = 1e-6
 

@@ -7,7 +7,7 @@ All views at once (Richardson 1972; Lucy 1974; Shepp & Vardi 1982)::
 λ = 1 is the classical multiplicative update (monotone in the Poisson
 likelihood); the projector may include a Gaussian PSF in A and Aᵀ:
 ``psf = "fixed"`` uses σ = ``psf_sigma_px`` EI pixels, ``"focus"`` the
-dataset's PSF model at focus (``problem.meta["psf"]``, :mod:`bench.optics`)
+dataset's PSF model at focus (``problem.meta["psf"]``, :mod:`bench.core.optics`)
 for every slice, ``"model"`` its depth-dependent σ per view and slice.
 Start: a uniform volume carrying the measured total intensity; voxels no
 view sees are 0. Pixels with A x = 0 contribute no
@@ -25,23 +25,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
 
-from bench.classical import ClassicalMethod, ClassicalParams, reciprocal, uniform_level
-from bench.errors import ParameterError
-from bench.optics import psf_sigma_px
-from bench.problem import Problem
-from bench.projector import ShiftAddProjector
+from bench.recon.classical import ClassicalMethod, ClassicalParams, multiplicative_update, reciprocal, uniform_level
+from bench.core.errors import ParameterError
+from bench.core.optics import psf_sigma_px
+from bench.core.problem import Problem
+from bench.recon.projector import ShiftAddProjector
 
 PSF_CHOICES = ("fixed", "focus", "model")
-
-
-@njit(parallel=True, fastmath=False, cache=True)
-def _multiplicative_update(volume, back, inv_sensitivity, lam):  # pragma: no cover - compiled
-    """volume ← volume · (back · inv_sensitivity)^λ, elementwise over flat arrays."""
-    for i in prange(volume.size):
-        factor = back[i] * inv_sensitivity[i]
-        volume[i] *= factor if lam == 1 else factor ** lam
 
 
 @dataclass(frozen=True)
@@ -98,5 +89,5 @@ class RLD(ClassicalMethod):
         ratio = np.divide(images, estimate, out=np.zeros_like(estimate), where=estimate > 0)
         back = projector.adjoint(ratio, out=state["buffer"])
         lam = np.float32(self.params.relaxation)
-        _multiplicative_update(volume.reshape(-1), back.reshape(-1), state["inv_sensitivity"].reshape(-1), lam)
+        multiplicative_update(volume.reshape(-1), back.reshape(-1), state["inv_sensitivity"].reshape(-1), lam)
         return volume

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bench.classical import ClassicalMethod, ClassicalParams, reciprocal, uniform_level
-from bench.projector import ShiftAddProjector
+from bench.recon.classical import ClassicalMethod, ClassicalParams, reciprocal, uniform_level
+from bench.recon.projector import ShiftAddProjector
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ What the runner expects from a method:
   the paper settings (cite the thesis table in a comment) and ``profiles``
   with overrides for the ``quick`` profile (a few minutes on 2 cores);
 - ``reconstruct(problem, progress=...)`` returning a
-  :class:`bench.problem.Reconstruction` whose ``volumes`` are finite float32
+  :class:`bench.core.problem.Reconstruction` whose ``volumes`` are finite float32
   arrays of shape (problem.n_instants, *problem.eval_grid.shape), indexed
   [z, y, x] on the eval grid. Wrong shapes, NaN or inf are recorded as a
   failed job;
@@ -24,13 +24,11 @@ What the runner expects from a method:
 The runner measures wall and CPU time, peak memory and threads around
 ``reconstruct`` and computes every metric; the method only reconstructs.
 
-numba kernels with ``cache=True``: in scripts and notebooks, load the
-plug-in through the registry (``default_registry().get("methods", "<name>")``),
-not ``import methods.<name>``. The registry loads the file under a module
-name of its own, and numba's cache records the module a kernel was compiled
-in: after a direct import the next ``bench`` run fails with
-``ModuleNotFoundError: No module named 'methods'`` while loading the cache
-(delete ``methods/__pycache__/*.nbi`` and ``*.nbc`` if it happened).
+numba kernels with ``cache=True`` belong in an importable module (the
+engine's, e.g. :func:`bench.recon.classical.multiplicative_update`, or a
+package of your own), not in the plug-in file: the registry loads a plug-in
+file under a module name of its own, and numba's cache records the module a
+kernel was compiled in.
 """
 
 from __future__ import annotations
@@ -38,9 +36,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from bench.errors import ParameterError
-from bench.plugins import Method, MonitorCallback
-from bench.problem import Problem, Reconstruction
+from bench.core.errors import ParameterError
+from bench.core.plugins import Method, MonitorCallback
+from bench.core.problem import Problem, Reconstruction
 
 
 @dataclass(frozen=True)
@@ -75,7 +73,7 @@ class TemplateMethod(Method):
         Inputs: ``problem.images`` (instants, views, h, w) float32, the
         elemental images in ``problem.geometry.view_numbers`` order, already
         binned as ``problem.geometry.binning`` says; ``problem.geometry`` the
-        calibrated views (``bench.projector.ShiftAddProjector`` builds the
+        calibrated views (``bench.recon.projector.ShiftAddProjector`` builds the
         shift-and-add system matrix from it); ``problem.times_s``. The problem
         holds no ground truth: the engine scores what you hand it. Call
         ``monitor(iteration, volumes)`` every few iterations and at the last

@@ -1,6 +1,6 @@
-"""Baseline: back-projection of the centre view alone, a z-smear along the optical axis (bench/baselines.py)."""
+"""Baseline: back-projection of the centre view alone, a z-smear along the optical axis (bench/recon/baselines.py)."""
 
-from bench.baselines import BackProjectionBase, BackProjectionParams
+from bench.recon.baselines import BackProjectionBase, BackProjectionParams
 from dataclasses import dataclass
 
 

@@ -1,7 +1,7 @@
 """Quality where the beamlets are: SSIM and NRMSE inside the beamlet mask, and the ghost fraction.
 
 The mask is the truth above 10 % of its maximum, dilated by half a FWHM
-(:meth:`bench.truth.Truth.beamlet_mask`); the beamlets fill about 2 % of the
+(:meth:`bench.core.truth.Truth.beamlet_mask`); the beamlets fill about 2 % of the
 volume, so whole-volume figures mostly score the empty background, where a
 one-view z-smear is already right. The ghost fraction is the share of the
 reconstructed (non-negative) intensity that lies outside the mask: smearing
@@ -15,9 +15,9 @@ import math
 
 import numpy as np
 
-from bench.columns import Column
-from bench.normalise import NormalisedMetric
-from bench.quality import mean_ssim, nrmse
+from bench.core.columns import Column
+from bench.scoring.normalise import NormalisedMetric
+from bench.scoring.quality import mean_ssim, nrmse
 
 
 def ghost_fraction(volume: np.ndarray, mask: np.ndarray) -> float:

@@ -2,7 +2,7 @@
 
 The slice-wise velocity (metrics/velocity.py) sees u and v only; where the
 tagged pattern has point-like features, a 3-D normalised cross-correlation
-of a cube around each one (bench/features.py) recovers w as well, the
+of a cube around each one (bench/scoring/features.py) recovers w as well, the
 component the FIMic's narrow angular range resolves worst. Scored on the
 reconstruction and on the truth itself (the floor of the estimator), over
 every pair of consecutive instants; NaN where the layout has no such feature.
@@ -13,10 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from bench.columns import Column
-from bench.evaluation import over_pairs_with_floor
-from bench.features import FeatureSettings, feature_displacements, feature_errors
-from bench.plugins import Metric
+from bench.core.columns import Column
+from bench.scoring.evaluation import over_pairs_with_floor
+from bench.scoring.features import FeatureSettings, feature_displacements, feature_errors
+from bench.core.plugins import Metric
 
 
 def _columns(prefix: str, label: str, headline: bool) -> tuple[Column, ...]:

@@ -18,10 +18,10 @@ import math
 
 import numpy as np
 
-from bench.columns import Column
-from bench.normalise import NormalisedMetric
-from bench.profiles import beamlet_at, line_profile_z
-from bench.problem import Beamlet
+from bench.core.columns import Column
+from bench.scoring.normalise import NormalisedMetric
+from bench.scoring.profiles import beamlet_at, line_profile_z
+from bench.core.problem import Beamlet
 
 
 def half_maximum_extent(z_um: np.ndarray, values: np.ndarray, *, edges_um: tuple[float, float] | None = None

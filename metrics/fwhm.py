@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bench.columns import Column
-from bench.errors import ParameterError
-from bench.normalise import NormalisationParams, NormalisedMetric
-from bench.profiles import PROFILE_Z_UM, beamlet_at, central_beamlet, line_profile_x, profile_fwhm
+from bench.core.columns import Column
+from bench.core.errors import ParameterError
+from bench.scoring.normalise import NormalisationParams, NormalisedMetric
+from bench.scoring.profiles import PROFILE_Z_UM, beamlet_at, central_beamlet, line_profile_x, profile_fwhm
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class FWHM(NormalisedMetric):
     """FWHM (µm) of the reconstructed and the true beamlet along x.
 
     The profile runs along x through the beamlet nearest the axis, at its
-    centre advected by the true flow at t₁ (``bench.profiles.beamlet_at``),
+    centre advected by the true flow at t₁ (``bench.scoring.profiles.beamlet_at``),
     through the actual peak found within ±``search_fwhm`` nominal FWHMs of
     that centre.
     Values are NaN where the depth lies outside the grid, no peak is found or

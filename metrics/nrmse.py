@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.columns import Column
-from bench.normalise import NormalisedMetric
-from bench.quality import nrmse
+from bench.core.columns import Column
+from bench.scoring.normalise import NormalisedMetric
+from bench.scoring.quality import nrmse
 
 
 class NRMSE(NormalisedMetric):

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from bench.columns import Column
-from bench.normalise import NormalisedMetric
-from bench.quality import mse
+from bench.core.columns import Column
+from bench.scoring.normalise import NormalisedMetric
+from bench.scoring.quality import mse
 
 
 class PSNR(NormalisedMetric):

@@ -6,10 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bench.columns import Column
-from bench.errors import ParameterError
-from bench.normalise import NormalisationParams, NormalisedMetric
-from bench.quality import SSIM_SIGMA, mean_ssim
+from bench.core.columns import Column
+from bench.core.errors import ParameterError
+from bench.scoring.normalise import NormalisationParams, NormalisedMetric
+from bench.scoring.quality import SSIM_SIGMA, mean_ssim
 
 
 @dataclass(frozen=True)

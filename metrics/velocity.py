@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from bench.columns import Column
-from bench.evaluation import over_pairs_with_floor
-from bench.plugins import Metric
-from bench.velocity import CorrelationSettings, beamlet_displacements, velocity_errors
+from bench.core.columns import Column
+from bench.scoring.evaluation import over_pairs_with_floor
+from bench.core.plugins import Metric
+from bench.scoring.velocity import CorrelationSettings, beamlet_displacements, velocity_errors
 
 
 def _columns(prefix: str, label: str, headline: bool) -> tuple[Column, ...]:

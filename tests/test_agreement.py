@@ -6,9 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.agreement import TRUTH, agreement_tables, default_reference, write_agreement
-from bench.problem import EvalGrid
-from bench.results import ResultStore
+from bench.scoring.agreement import TRUTH, agreement_tables, default_reference, write_agreement
+from bench.core.problem import EvalGrid
+from bench.store.results import ResultStore
 
 GRID = EvalGrid((16, 24, 24), ((-768.0, 768.0), (-768.0, 768.0), (-900.0, 900.0)))
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.errors import ParameterError
-from bench.evaluation import Evaluator
-from bench.geometry import FIMicGeometry
-from bench.problem import Beamlet, EvalGrid, Problem
-from bench.projector import ShiftAddProjector
-from bench.registry import default_registry
-from bench.truth import Truth
+from bench.core.errors import ParameterError
+from bench.scoring.evaluation import Evaluator
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import Beamlet, EvalGrid, Problem
+from bench.recon.projector import ShiftAddProjector
+from bench.core.registry import default_registry
+from bench.core.truth import Truth
 
 GEOMETRY = FIMicGeometry.default().binned(8).subset([1, 3, 6, 8, 10, 12, 14, 17, 19])
 GRID = EvalGrid((15, 57, 57))  # the projector's isotropic grid at binning 8

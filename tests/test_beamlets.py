@@ -9,14 +9,15 @@ import warnings
 import numpy as np
 import pytest
 
-from bench import dataset_store
-from bench.beamlets import BeamletArray, sigma_um
+from bench.store import datasets as dataset_store
+from bench.store import loading
+from bench.simulation.beamlets import BeamletArray, sigma_um
 from bench.cli import main
-from bench.errors import ParameterError
-from bench.flows import PoiseuilleFlow
-from bench.problem import Beamlet, EvalGrid
-from bench.registry import default_registry
-from bench.synthesis import SynthesisParams, SyntheticCase, ground_truth, warn_leaving_beamlets
+from bench.core.errors import ParameterError
+from bench.simulation.flows import PoiseuilleFlow
+from bench.core.problem import Beamlet, EvalGrid
+from bench.core.registry import default_registry
+from bench.simulation.synthesis import SynthesisParams, SyntheticCase, ground_truth, warn_leaving_beamlets
 
 TILT, AZIMUTH, LENGTH = 10.0, 30.0, 1000.0
 SMALL = {"grid": 16, "batch_points": 5000, "max_points": 5000}
@@ -164,7 +165,7 @@ def test_tilted_crossing_dataset_records_beamlets_and_crossings(tmp_path):
     assert len(meta["beamlets"]) == 12 and meta["beamlets"][0]["tilt_deg"] == 10.0
     assert meta["beamlets"][6]["tilt_deg"] == 20.0
     assert len(meta["crossings_um"]) == 6 and all(len(c) == 3 for c in meta["crossings_um"])
-    truth = dataset_store.load_truth(path)
+    truth = loading.load_truth(path)
     assert truth.beamlets[0].z_range_um == tuple(meta["beamlets"][0]["z_range_um"])
     assert truth.z_range_um == pytest.approx((-492.4, 492.4), abs=0.1)
     assert not np.array_equal(truth.volumes[0], truth.volumes[1])

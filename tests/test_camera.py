@@ -8,15 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from bench import dataset_store
-from bench.camera import Camera
-from bench.beamlets import BeamletArray
-from bench.errors import ParameterError
-from bench.geometry import FIMicGeometry
-from bench.preprocess import background_fit, tag_images
-from bench.presets import PRESET_FIELDS, PRESETS
-from bench.registry import default_registry
-from bench.render_exact import render_exact
+from bench.store import datasets as dataset_store
+from bench.store import loading
+from bench.simulation.camera import Camera
+from bench.simulation.beamlets import BeamletArray
+from bench.core.errors import ParameterError
+from bench.core.geometry import FIMicGeometry
+from bench.store.preprocess import background_fit, tag_images
+from bench.simulation.presets import PRESET_FIELDS, PRESETS
+from bench.core.registry import default_registry
+from bench.simulation.render_exact import render_exact
 
 PIXELS = 1_000_000
 
@@ -131,7 +132,7 @@ def test_lab_entry_stores_counts_reference_and_both_calibrations(lab):
     assert error["offset_rms_px"] == pytest.approx(1.0) and error["tilt_rms"] == pytest.approx(2e-4)
     k, depth = FIMicGeometry.default().px_per_um, 1800.0
     assert error["reprojection_rms_px"] == pytest.approx(math.sqrt(1.0 + (k * 2e-4 * depth) ** 2 / 12), rel=1e-9)
-    problem = dataset_store.load_problem(path)
+    problem = loading.load_problem(path)
     assert "psf" in problem.meta and "calibration_error" not in problem.meta
     assert problem.images.min() >= 0 and np.isfinite(problem.images).all()
 
@@ -153,7 +154,7 @@ def test_calibration_error_is_in_the_images_not_in_the_methods_calibration(misca
     offsets = np.array([(b.b_x - a.b_x, b.b_y - a.b_y) for a, b in used])
     assert math.sqrt(np.mean(np.sum(offsets**2, axis=1))) == pytest.approx(1.0)
     assert all(a == b for a, b in zip(true.views, methods.views) if not a.used)
-    problem = dataset_store.load_problem(path)
+    problem = loading.load_problem(path)
     assert problem.geometry.views == methods.views
     beamlets = BeamletArray.grid()
     rendered_true = render_exact(beamlets, true)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.classical import ClassicalParams, resample, uniform_level
-from bench.errors import DatasetError, ParameterError
-from bench.geometry import FIMicGeometry
-from bench.problem import EvalGrid, Problem
-from bench.projector import ShiftAddProjector
-from bench.registry import default_registry
+from bench.recon.classical import ClassicalParams, resample, uniform_level
+from bench.core.errors import DatasetError, ParameterError
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import EvalGrid, Problem
+from bench.recon.projector import ShiftAddProjector
+from bench.core.registry import default_registry
 
 GEOMETRY = FIMicGeometry.default().binned(8).subset([1, 3, 6, 8, 10, 12, 14, 17, 19])
 NZ = 11
@@ -20,7 +20,7 @@ METHODS = ["mart", "sart", "rld"]
 
 
 def _beamlets(points_um: np.ndarray, shift_x_um: float = 0.0) -> np.ndarray:
-    """3 × 2 Gaussian beamlets along z (DESIGN.md §3: 500 µm apart, FWHM 90 µm), cut below 1e-3."""
+    """3 × 2 Gaussian beamlets along z (docs/architecture.md §3: 500 µm apart, FWHM 90 µm), cut below 1e-3."""
     sigma = 90.0 / 2.3548
     field = np.zeros(points_um.shape[:-1])
     for cx in (-500.0, 0.0, 500.0):

@@ -20,16 +20,18 @@ import pytest
 import scipy.io
 import tifffile
 
-from bench import dataset_store
-from bench.beamlets import BeamletArray
+from bench.store import datasets as dataset_store
+from bench.store import loading
+from bench.store import entries
+from bench.simulation.beamlets import BeamletArray
 from bench.cli import main
-from bench.errors import DatasetError
-from bench.files import file_hash
-from bench.geometry import FIMicGeometry
-from bench.params import params_dict
-from bench.problem import EvalGrid
-from bench.registry import default_registry
-from bench.synthesis import ground_truth
+from bench.core.errors import DatasetError
+from bench.core.files import file_hash
+from bench.core.geometry import FIMicGeometry
+from bench.core.params import params_dict
+from bench.core.problem import EvalGrid
+from bench.core.registry import default_registry
+from bench.simulation.synthesis import ground_truth
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["--set", "grid=32", "--set", "max_points=20000", "--imaging", "ideal", "--quiet"]  # the plug-in default
@@ -58,7 +60,7 @@ def test_build_writes_a_complete_entry(built):
         assert {f"sensor_t{i}.tif", f"views_t{i}.tif", f"gt_t{i}.mat"} <= names
     meta = json.loads((built / "meta.json").read_text())
     assert names == {*meta["files"], "meta.json"} and "calibration.csv" in names  # every listed file, no other
-    assert set(meta["checksums"]) == set(meta["files"]) and dataset_store.check_entry(built) is None
+    assert set(meta["checksums"]) == set(meta["files"]) and entries.check_entry(built) is None
     assert built == dataset_store.dataset_path("poiseuille", root=built.parent, overrides=SMALL_OVERRIDES)
     assert meta["times_s"] == [0.0, 0.1] and meta["seed"] == 0 and meta["params"]["grid"] == 32
     assert len(meta["points_per_beamlet"]) == 2 and len(meta["generation_s"]) == 2
@@ -102,7 +104,7 @@ def test_same_parameters_give_the_same_bytes(built, tmp_path):
 
 
 def test_load_problem_and_truth(built):
-    problem, truth = dataset_store.load_case(built)
+    problem, truth = loading.load_case(built)
     meta = problem.meta
     assert problem.images.shape == (2, 19, 454, 454) and problem.images.dtype == np.float32
     assert truth.volumes.shape == (2, 32, 32, 32) and problem.dt_s == pytest.approx(0.1)
@@ -122,9 +124,9 @@ def test_load_problem_and_truth(built):
 
 def test_a_method_cannot_reach_the_truth(built):
     """Nothing a method receives holds the truth volumes, the beamlets, the flow or its parameters."""
-    problem, truth = dataset_store.load_case(built)
+    problem, truth = loading.load_case(built)
     assert not hasattr(problem, "ground_truth") and not hasattr(problem, "beamlets")
-    assert set(problem.meta) <= set(dataset_store.IMAGING_META)
+    assert set(problem.meta) <= set(loading.IMAGING_META)
     assert not {"beamlets", "params", "flow", "beamlet_z_range_um", "seed"} & set(problem.meta)
 
     def arrays(value, depth=0):
@@ -144,7 +146,7 @@ def test_a_method_cannot_reach_the_truth(built):
         assert array.shape[-3:] != truth.volumes.shape[-3:] or not np.array_equal(array, truth.volumes[..., :, :, :])
     assert not any(callable(v) for v in vars(problem).values())
 
-    binned = dataset_store.load_problem(built, views=(9, 10, 11), binning=2)
+    binned = loading.load_problem(built, views=(9, 10, 11), binning=2)
     assert binned.images.shape == (2, 3, 227, 227) and binned.geometry.binning == 2
     assert binned.geometry.view_numbers == (9, 10, 11)
     np.testing.assert_allclose(binned.images[1], FIMicGeometry.bin_image(problem.images[1, 8:11], 2), rtol=1e-6)
@@ -240,14 +242,14 @@ DAMAGE = {
 def test_a_changed_entry_is_refused_by_name_with_the_command_that_rebuilds_it(built, tmp_path, damage):
     change, message = DAMAGE[damage]
     entry = _copy(built, tmp_path)
-    assert dataset_store.check_entry(entry) is None
+    assert entries.check_entry(entry) is None
     change(entry)
     with pytest.raises(DatasetError, match="rebuild it with: ") as error:
-        dataset_store.load_case(entry)
+        loading.load_case(entry)
     text = str(error.value)
     assert message in text and "\n" not in text
-    assert text.endswith(f"rebuild it with: {dataset_store.rebuild_command(entry)}")
-    assert dataset_store.rebuild_command(entry) == (f"python -m bench datasets build poiseuille --profile quick "
+    assert text.endswith(f"rebuild it with: {entries.rebuild_command(entry)}")
+    assert entries.rebuild_command(entry) == (f"python -m bench datasets build poiseuille --profile quick "
                                                     f"--out {tmp_path} --imaging ideal --set max_points=20000 "
                                                     f"--set grid=32")
 
@@ -256,13 +258,13 @@ def test_a_changed_entry_is_refused_by_name_with_the_command_that_rebuilds_it(bu
 def test_build_rebuilds_an_entry_that_fails_verification(built, tmp_path, capsys, damage):
     entry = _copy(built, tmp_path)
     DAMAGE[damage][0](entry)
-    text = str(dataset_store.check_entry(entry))
-    command = shlex.split(dataset_store.rebuild_command(entry))
+    text = str(entries.check_entry(entry))
+    command = shlex.split(entries.rebuild_command(entry))
     capsys.readouterr()
     assert main([*command[3:], "--quiet"]) == 0  # the command the error message gives
     out, err = capsys.readouterr()
     assert out.startswith(f"rebuilt {entry}") and f"rebuilding {entry}: {text}" in err
-    assert dataset_store.check_entry(entry) is None
+    assert entries.check_entry(entry) is None
     assert (entry / "views_t0.tif").read_bytes() == (built / "views_t0.tif").read_bytes()
     assert _entries(tmp_path) == [built.name]  # no temporary or old folder left
 
@@ -286,7 +288,7 @@ def test_verify_reports_every_entry(built, tmp_path, capsys):
 
 
 def test_a_killed_build_leaves_a_folder_the_next_build_removes(tmp_path, capsys):
-    code = ("from bench import dataset_store; dataset_store.ensure_dataset('poiseuille', root=%r, "
+    code = ("from bench.store import datasets; datasets.ensure_dataset('poiseuille', root=%r, "
             "overrides={'grid': '32', 'max_points': '20000000'}, progress=False)" % str(tmp_path))
     child = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT)
     deadline = time.monotonic() + 60
@@ -296,7 +298,7 @@ def test_a_killed_build_leaves_a_folder_the_next_build_removes(tmp_path, capsys)
     child.wait()
     (left,) = tmp_path.glob(".*.tmp")
     assert f".build-{child.pid}@" in left.name
-    assert dataset_store.remove_stale_builds(tmp_path) == [left]
+    assert entries.remove_stale_builds(tmp_path) == [left]
     assert f"removed {left}: left by an interrupted build (its build process {child.pid} is gone)" in \
         capsys.readouterr().err
     assert not left.exists()
@@ -318,7 +320,7 @@ def test_only_abandoned_temporary_folders_are_removed(tmp_path, capsys):
     for name in list(folders)[3:] + [list(folders)[1]]:
         for path in (folders[name] / "part", folders[name]):
             os.utime(path, (time.time() - 7200, time.time() - 7200))
-    removed = dataset_store.remove_stale_builds(tmp_path)
+    removed = entries.remove_stale_builds(tmp_path)
     assert sorted(p.name for p in removed) == sorted(list(folders)[i] for i in (0, 3, 4))
     err = capsys.readouterr().err
     assert f"its build process {gone.pid} is gone" in err and "nothing was written in it for 2.0 h" in err
@@ -337,7 +339,7 @@ def test_a_concurrent_build_waits_and_reuses(built, tmp_path, monkeypatch):
             yield held
 
     monkeypatch.setattr(dataset_store, "exclusive", first_finishes_meanwhile)
-    monkeypatch.setattr(dataset_store, "_work_folder", lambda *a: builds.append(a))
+    monkeypatch.setattr(entries, "_work_folder", lambda *a: builds.append(a))
     path = dataset_store.ensure_dataset("poiseuille", root=tmp_path, overrides=SMALL_OVERRIDES, progress=False)
     assert path == entry and builds == []
 
@@ -347,7 +349,7 @@ def test_interrupted_build_leaves_no_folder(tmp_path, monkeypatch, error):
     def fail(*args, **kwargs):
         raise error("stop")
 
-    monkeypatch.setattr(dataset_store.scipy.io, "savemat", fail)  # the ground truth of instant 0
+    monkeypatch.setattr(scipy.io, "savemat", fail)  # the ground truth of instant 0
     with pytest.raises(error):
         dataset_store.ensure_dataset("poiseuille", root=tmp_path, overrides=SMALL_OVERRIDES, progress=False)
     assert _entries(tmp_path) == []
@@ -376,9 +378,9 @@ def test_a_calibration_file_renders_its_own_entry(built, tmp_path, capsys):
         "poiseuille", root=tmp_path / "data", overrides=SMALL_OVERRIDES, calibration=path)
     meta = json.loads((entry / "meta.json").read_text())
     assert meta["calibration_hash"] == file_hash(path) and meta["calibration_file"] == str(path.resolve())
-    assert dataset_store.load_problem(entry).geometry.views == FIMicGeometry.from_csv(path).views
+    assert loading.load_problem(entry).geometry.views == FIMicGeometry.from_csv(path).views
     assert (entry / "views_t0.tif").read_bytes() != (built / "views_t0.tif").read_bytes()
-    assert f"--calibration {path.resolve()}" in dataset_store.rebuild_command(entry)
+    assert f"--calibration {path.resolve()}" in entries.rebuild_command(entry)
     table.loc[table["view"] == 7, "b_y"] = -400.0
     table.to_csv(path, index=False)
     capsys.readouterr()
@@ -414,7 +416,7 @@ def test_turbulent_builds_with_synthetic_field_and_with_a_cutout(tmp_path):
     unit = meta["flow"]["convective_time_s"]
     t1 = default_registry().get("datasets", "turbulent").make_params("paper", small).times_convective[1]
     assert meta["times_s"][1] == pytest.approx(t1 * unit) and meta["flow"]["kind"] == "synthetic channel"
-    problem, truth = dataset_store.load_case(path, binning=4)
+    problem, truth = loading.load_case(path, binning=4)
     assert problem.images.shape == (2, 19, 113, 113)
     assert not np.array_equal(truth.volumes[0], truth.volumes[1])
 
@@ -427,7 +429,7 @@ def test_turbulent_builds_with_synthetic_field_and_with_a_cutout(tmp_path):
     np.savez(cutout, x=x, y=x, z=z, u=np.full(shape, u0), v=np.zeros(shape), w=np.zeros(shape))
     overrides = {**small, "grid": 32, "velocity_file": str(cutout)}
     path = dataset_store.ensure_dataset("turbulent", root=tmp_path, overrides=overrides, progress=False)
-    problem, case_truth = dataset_store.load_case(path, views=(10,), binning=8)
+    problem, case_truth = loading.load_case(path, views=(10,), binning=8)
     grid, truth = problem.eval_grid, case_truth.volumes
     params = default_registry().get("datasets", "turbulent").make_params("paper", overrides)
     beamlets = params.beamlet_array()

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy.special import erf
 
-from bench.errors import ParameterError
-from bench.evaluation import Scoring
-from bench.features import FeatureSettings, feature_displacements, feature_errors
-from bench.geometry import FIMicGeometry
-from bench.problem import Beamlet, EvalGrid, Problem
-from bench.registry import default_registry
-from bench.truth import Truth
+from bench.core.errors import ParameterError
+from bench.scoring.evaluation import Scoring
+from bench.scoring.features import FeatureSettings, feature_displacements, feature_errors
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import Beamlet, EvalGrid, Problem
+from bench.core.registry import default_registry
+from bench.core.truth import Truth
 
 GRID = EvalGrid((60, 64, 64))  # 24 µm lateral, 30 µm axial voxels
 SIGMA = 90.0 / 2.3548

@@ -9,15 +9,9 @@ import h5py
 import numpy as np
 import pytest
 
-from bench.errors import DatasetError
-from bench.flows import (
-    GriddedFlow,
-    PoiseuilleFlow,
-    SyntheticChannelFlow,
-    advect,
-    mean_velocity_plus,
-    rk4_steps,
-)
+from bench.core.errors import DatasetError
+from bench.simulation.channel_turbulence import SyntheticChannelFlow, mean_velocity_plus
+from bench.simulation.flows import GriddedFlow, PoiseuilleFlow, advect, rk4_steps
 
 # The shared reference data sit beside the checkout (../shared/data); FIMIC_BENCH_SHARED names another place.
 _SHARED_CANDIDATES = [Path(p) for p in (os.environ.get("FIMIC_BENCH_SHARED"),) if p] + [

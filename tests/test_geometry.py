@@ -8,8 +8,8 @@ import pandas as pd
 import pytest
 
 from bench.cli import main
-from bench.errors import CalibrationError
-from bench.geometry import FIMicGeometry, parse_views
+from bench.core.errors import CalibrationError
+from bench.core.geometry import FIMicGeometry, parse_views
 
 
 @pytest.fixture(scope="module")

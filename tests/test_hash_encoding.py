@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from bench.errors import ParameterError
+from bench.core.errors import ParameterError
 from bench.neural import hash_encoding_fast
 from bench.neural.hash_encoding import (
     INIT_SCALE,

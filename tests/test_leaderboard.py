@@ -6,8 +6,8 @@ import math
 
 import pandas as pd
 
-from bench.columns import Column
-from bench.leaderboard import build, leaderboard_text
+from bench.core.columns import Column
+from bench.report.leaderboard import build, leaderboard_text
 
 COLUMNS = (
     Column("mask_nrmse", "NRMSE in beamlets", "", "lower", headline=True),

@@ -19,13 +19,13 @@ from skimage.metrics import (
     structural_similarity,
 )
 
-from bench.errors import ParameterError
-from bench.evaluation import Scoring
-from bench.geometry import FIMicGeometry
-from bench.normalise import least_squares_gain, normalise_pair
-from bench.problem import Beamlet, EvalGrid, Problem
-from bench.profiles import central_beamlet, half_maximum_width, line_profile_x, peak_height, profile_fwhm
-from bench.truth import Truth
+from bench.core.errors import ParameterError
+from bench.scoring.evaluation import Scoring
+from bench.core.geometry import FIMicGeometry
+from bench.scoring.normalise import least_squares_gain, normalise_pair
+from bench.core.problem import Beamlet, EvalGrid, Problem
+from bench.scoring.profiles import central_beamlet, half_maximum_width, line_profile_x, peak_height, profile_fwhm
+from bench.core.truth import Truth
 
 ROOT = Path(__file__).resolve().parent.parent
 SIGMA_PER_FWHM = 1 / (2 * math.sqrt(2 * math.log(2)))  # σ = FWHM / 2.3548
@@ -67,7 +67,7 @@ def scoring_of(recon: np.ndarray, truth: np.ndarray, beamlets: tuple[Beamlet, ..
     return Scoring(problem, Truth(truth, beamlets, flow_map, z_range_um), recon)
 
 
-# DESIGN.md §3: 3 × 2 beamlets, 500 µm apart, FWHM 90 µm.
+# docs/architecture.md §3: 3 × 2 beamlets, 500 µm apart, FWHM 90 µm.
 BEAMLETS = tuple(Beamlet(x, y) for y in (-250.0, 250.0) for x in (-500.0, 0.0, 500.0))
 
 

@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from bench.beamlets import BeamletArray
-from bench.geometry import FIMicGeometry
-from bench.neural.hash_encoding import HashEncoding, HashGridLayout
-from bench.problem import EvalGrid
-from bench.projector import ShiftAddProjector
-from bench.registry import default_registry
-from bench.synthesis import SynthesisParams, render_instant
-from bench.velocity import beamlet_displacements
+from bench.simulation.beamlets import BeamletArray
+from bench.core.geometry import FIMicGeometry
+from bench.neural.hash_encoding import HashEncoding
+from bench.neural.hash_grid import HashGridLayout
+from bench.core.problem import EvalGrid
+from bench.recon.projector import ShiftAddProjector
+from bench.core.registry import default_registry
+from bench.simulation.synthesis import SynthesisParams, render_instant
+from bench.scoring.velocity import beamlet_displacements
 
 BEAMLETS = BeamletArray.grid()  # thesis Table 3.2: 3 × 2 beamlets, FWHM 90 µm
 

@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from bench.beamlets import FWHM_PER_SIGMA, BeamletArray
-from bench.errors import ParameterError
-from bench.geometry import FIMicGeometry
-from bench.optics import FIMicOptics, psf_sigma_px
-from bench.problem import Beamlet, EvalGrid, Problem
-from bench.projector import ShiftAddProjector
-from bench.registry import default_registry
-from bench.render_exact import render_exact
+from bench.simulation.beamlets import FWHM_PER_SIGMA, BeamletArray
+from bench.core.errors import ParameterError
+from bench.core.geometry import FIMicGeometry
+from bench.core.optics import FIMicOptics, psf_sigma_px
+from bench.core.problem import Beamlet, EvalGrid, Problem
+from bench.recon.projector import ShiftAddProjector
+from bench.core.registry import default_registry
+from bench.simulation.render_exact import render_exact
 
 GEOMETRY = FIMicGeometry.default()
 OPTICS = FIMicOptics()

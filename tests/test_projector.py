@@ -7,9 +7,9 @@ import pytest
 import scipy.ndimage
 import torch
 
-from bench.errors import BenchError, ParameterError
-from bench.geometry import FIMicGeometry
-from bench.projector import (_ROW_BLOCK, _SLICE_BLOCK, ShiftAddProjector, _adjoint_kernel, _forward_kernel,
+from bench.core.errors import BenchError, ParameterError
+from bench.core.geometry import FIMicGeometry
+from bench.recon.projector import (_ROW_BLOCK, _SLICE_BLOCK, ShiftAddProjector, _adjoint_kernel, _forward_kernel,
                              recon_grid)
 
 BASE = FIMicGeometry.default()

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from bench import dataset_store
-from bench.classical import isotropic_nz, resample
-from bench.projector import ShiftAddProjector
+from bench.store import datasets as dataset_store
+from bench.store import loading
+from bench.recon.classical import isotropic_nz, resample
+from bench.recon.projector import ShiftAddProjector
 
 # Stated tolerance: after one least-squares gain, the projected ground truth
 # differs from the 70 000-point-per-beamlet Monte Carlo views (binned 4×) by
@@ -19,7 +20,7 @@ NRMSE_TOLERANCE = 0.015
 def case(tmp_path_factory):
     root = tmp_path_factory.mktemp("data")
     path = dataset_store.ensure_dataset("poiseuille", root=root, overrides={"grid": 96}, progress=False)
-    return dataset_store.load_case(path, views=(1, 5, 10, 12, 19), binning=4)
+    return loading.load_case(path, views=(1, 5, 10, 12, 19), binning=4)
 
 
 @pytest.mark.parametrize("instant", [0, 1])

@@ -10,10 +10,12 @@ import pandas as pd
 import pytest
 import tifffile
 
-from bench import dataset_store
-from bench.errors import DatasetError, ParameterError
-from bench.recording import KIND, import_recording
-from bench.registry import default_registry
+from bench.store import datasets as dataset_store
+from bench.store import loading
+from bench.store import entries
+from bench.core.errors import DatasetError, ParameterError
+from bench.store.recording import KIND, import_recording
+from bench.core.registry import default_registry
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +37,9 @@ def test_a_recording_without_truth_loads_and_reconstructs(lab, tmp_path):
     meta = json.loads((entry / "meta.json").read_text())
     assert meta["kind"] == KIND and not any(name.startswith("gt_") for name in meta["files"])
     assert meta["times_s"] == [0.0, 0.1] and meta["psf"]["model"] == "fimic-gaussian"
-    assert dataset_store.check_entry(entry) is None
-    recorded = dataset_store.load_problem(entry, binning=4)
-    synthetic = dataset_store.load_problem(lab, binning=4)
+    assert entries.check_entry(entry) is None
+    recorded = loading.load_problem(entry, binning=4)
+    synthetic = loading.load_problem(lab, binning=4)
     assert recorded.images.shape == synthetic.images.shape == (2, 19, 113, 113)
     # The same preprocessing: the recording's relative dips are the dataset's tags over its µm scale.
     scale = json.loads((lab / "meta.json").read_text())["bleached_scale_um"]
@@ -53,7 +55,7 @@ def test_ei_stacks_import_like_sensor_frames(lab, tmp_path):
     entry = import_recording("stacks", stacks, lab / "calibration.csv", root=tmp_path, times_s=[0.0, 0.1],
                              contrast="bleached", dark_offset_counts=100.0, grid=16)
     np.testing.assert_array_equal(tifffile.imread(entry / "views_t1.tif"), tifffile.imread(lab / "views_t1.tif"))
-    assert dataset_store.load_problem(entry, binning=4).images.max() > 0  # background fitted per view
+    assert loading.load_problem(entry, binning=4).images.max() > 0  # background fitted per view
 
 
 def _nothing_written(root: Path) -> bool:
@@ -107,8 +109,9 @@ def lab32(tmp_path_factory) -> tuple[Path, Path]:
 
 
 def test_bench_run_takes_an_imported_recording_and_compares_the_methods_without_truth(lab32, tmp_path):
-    from bench.agreement import AGREEMENT_FILE, VELOCITY_FILE
-    from bench.runner import make_plan, run
+    from bench.scoring.agreement import AGREEMENT_FILE, VELOCITY_FILE
+    from bench.run.plan import make_plan
+    from bench.run.runner import run
 
     synthetic, imports = lab32
     plan = make_plan(default_registry(), methods="rld,zsmear", datasets="labrec", data_root=imports,
@@ -121,7 +124,7 @@ def test_bench_run_takes_an_imported_recording_and_compares_the_methods_without_
     assert agreement["ssim"].between(-1, 1).all() and (agreement["nrmse"] > 0).all()
     # RLD's recovered velocity follows the parabola the stripped truth had; the z-smear's cannot (one u for all z).
     velocity = pd.read_csv(outcome.run_dir / VELOCITY_FILE)
-    truth = dataset_store.load_truth(synthetic)
+    truth = loading.load_truth(synthetic)
 
     def error_pct(method: str) -> float:
         rows = velocity[(velocity["method"] == method) & velocity["valid"]]
@@ -134,8 +137,8 @@ def test_bench_run_takes_an_imported_recording_and_compares_the_methods_without_
 
 
 def test_an_unknown_dataset_names_the_imported_recordings(lab32):
-    from bench.errors import BenchError
-    from bench.runner import make_plan
+    from bench.core.errors import BenchError
+    from bench.run.plan import make_plan
 
     with pytest.raises(BenchError, match="recordings imported in .*: labrec"):
         make_plan(default_registry(), methods="rld", datasets="labrc", data_root=lab32[1])

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import ast
+import os
+import subprocess
 import sys
 import textwrap
 from importlib.metadata import EntryPoint
@@ -9,13 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from bench import registry as plugin_registry
-from bench.errors import BenchError
-from bench.plugins import Method, Metric
+from bench.core import registry as plugin_registry
+from bench.core.errors import BenchError
+from bench.core.plugins import Method, Metric
+
+ROOT = Path(__file__).resolve().parent.parent
 
 METHOD = '''
 from dataclasses import dataclass
-from bench.plugins import Method
+from bench.core.plugins import Method
 
 
 @dataclass(frozen=True)
@@ -101,7 +106,7 @@ def test_duplicate_names_are_reported(tmp_path):
 
 def test_nameless_plugins_and_non_dataclass_params_are_reported(tmp_path):
     write(tmp_path, "methods", "odd.py", '''
-        from bench.plugins import Method
+        from bench.core.plugins import Method
 
         class Nameless(Method):
             description = "no name"
@@ -131,3 +136,29 @@ def test_the_repository_metrics_load_and_the_template_is_skipped():
         assert issubclass(cls, Metric) and cls.make_params("quick").normalisation == "percentile"
     assert "template" not in registry.names("methods")
     assert not [p for p in registry.problems if "/metrics/" in p]
+
+
+def test_no_plugin_file_caches_numba_kernels():
+    """numba's cache records the module a kernel was compiled in; a plug-in file has two names (the registry's
+    and a direct import's), so its cached kernels would break the other: kernels live in engine modules."""
+    for kind in ("methods", "datasets", "metrics"):
+        for path in sorted((ROOT / kind).glob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.keyword) and node.arg == "cache" and getattr(node.value, "value", False):
+                    raise AssertionError(f"{path}: a numba kernel with cache=True (move it into bench/)")
+
+
+def test_a_direct_import_of_a_plugin_file_does_not_break_the_registry(tmp_path):
+    """The trap: `import methods.rld` in a script, then a `bench` run loading rld through the registry."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    direct = ("import sys, numpy as np; sys.path.insert(0, %r); import methods.rld as m; "
+              "v = np.ones(8, np.float32); m.multiplicative_update(v, np.full(8, 2, np.float32), "
+              "np.ones(8, np.float32), 1.0); assert (v == 2).all()") % str(ROOT)
+    through_registry = ("import numpy as np; from bench.core.registry import default_registry; "
+                        "import sys; rld = sys.modules[default_registry().get('methods', 'rld').__module__]; "
+                        "v = np.ones(8, np.float32); rld.multiplicative_update(v, np.full(8, 3, np.float32), "
+                        "np.ones(8, np.float32), 1.0); assert (v == 3).all()")
+    for code in (direct, through_registry, direct):
+        result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                                timeout=300)
+        assert result.returncode == 0, result.stderr[-2000:]

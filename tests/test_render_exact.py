@@ -8,16 +8,16 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bench.beamlets import BeamletArray, sigma_um
-from bench.classical import isotropic_nz, resample
-from bench.geometry import FIMicGeometry
-from bench.presets import THESIS_SMOOTHING_PX
-from bench.problem import EvalGrid
-from bench.projector import ShiftAddProjector
-from bench.registry import default_registry
-from bench.render_exact import paste, quadrature, render_exact
-from bench.synthesis import SynthesisParams, ground_truth, render_instant
-from bench.tags import tagged
+from bench.simulation.beamlets import BeamletArray, sigma_um
+from bench.recon.classical import isotropic_nz, resample
+from bench.core.geometry import FIMicGeometry
+from bench.simulation.presets import THESIS_SMOOTHING_PX
+from bench.core.problem import EvalGrid
+from bench.recon.projector import ShiftAddProjector
+from bench.core.registry import default_registry
+from bench.simulation.render_exact import paste, quadrature, render_exact
+from bench.simulation.synthesis import SynthesisParams, ground_truth, render_instant
+from bench.simulation.tags import tagged
 
 GEOMETRY = FIMicGeometry.default()
 VIEWS = GEOMETRY.subset([1, 10, 19])

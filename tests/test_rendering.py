@@ -9,12 +9,12 @@ import pytest
 import torch
 from scipy.special import erf
 
-from bench.geometry import FIMicGeometry
+from bench.core.geometry import FIMicGeometry
 from bench.neural.field import NeuralField
 from bench.neural.fourier_encoding import FourierEncoding
 from bench.neural.rays import RayTable, clip_to_box, pixel_rays, stratified_depths, view_direction
 from bench.neural.render import render
-from bench.problem import DEFAULT_BOUNDS_UM
+from bench.core.problem import DEFAULT_BOUNDS_UM
 
 SIGMA_UM = 90.0 / (2 * math.sqrt(2 * math.log(2)))
 

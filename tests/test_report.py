@@ -23,17 +23,22 @@ from matplotlib.colors import to_hex
 import pandas as pd
 import pytest
 
-from bench import cli, report, report_figures
-from bench import registry as plugin_registry
-from bench.beamlets import BeamletArray
-from bench.columns import ENGINE_COLUMNS, Column
-from bench.errors import BenchError
-from bench.geometry import FIMicGeometry
-from bench.problem import Beamlet, EvalGrid, Problem
-from bench.report import cli_report, find_run, list_runs, write_report
-from bench.results import ResultStore
-from bench.runner import make_plan, run
-from bench.truth import Truth
+from bench import cli
+from bench.report import figures as report_figures
+from bench.report import html as kit
+from bench.report import page as report
+from bench.core import registry as plugin_registry
+from bench.simulation.beamlets import BeamletArray
+from bench.core.columns import ENGINE_COLUMNS, Column
+from bench.core.errors import BenchError
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import Beamlet, EvalGrid, Problem
+from bench.report.page import cli_report, write_report
+from bench.store.reader import find_run, list_runs
+from bench.store.results import ResultStore
+from bench.run.plan import make_plan
+from bench.run.runner import run
+from bench.core.truth import Truth
 
 ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -47,8 +52,8 @@ import numpy as np
 import pandas as pd
 from scipy.ndimage import gaussian_filter
 
-from bench.plugins import Method
-from bench.problem import Reconstruction
+from bench.core.plugins import Method
+from bench.core.problem import Reconstruction
 
 
 def _reconstruct(problem, monitor, final_sigma, error_column):
@@ -100,7 +105,7 @@ class Broken(Method):
 """
 
 DATASETS = """
-from bench.plugins import Dataset
+from bench.core.plugins import Dataset
 
 
 class Tiny(Dataset):
@@ -114,8 +119,8 @@ class Blind(Dataset):
 """
 
 PLUGIN_METRICS = f"""
-from bench.columns import Column
-from bench.plugins import Metric
+from bench.core.columns import Column
+from bench.core.plugins import Metric
 
 
 class Sparkle(Metric):
@@ -302,12 +307,14 @@ def test_a_plugin_metric_column_appears_by_its_declaration(report_page):
 
 
 def test_the_report_names_no_metric_outside_its_figure_names(declared):
-    """Tables render the declarations: the only result names in bench/report.py are FIGURE_NAMES'."""
-    tree = ast.parse(inspect.getsource(report))
-    figure_names = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "FigureNames")
-    inside = {id(n) for n in ast.walk(figure_names)}
-    literals = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
-                and id(n) not in inside}
+    """Tables render the declarations: the only result names in bench/report/ are FIGURE_NAMES'."""
+    folder = Path(inspect.getsourcefile(report)).parent
+    trees = [ast.parse(path.read_text(encoding="utf-8")) for path in sorted(folder.glob("*.py"))]
+    figure_names = [n for tree in trees for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "FigureNames"]
+    assert len(figure_names) == 1
+    inside = {id(n) for n in ast.walk(figure_names[0])}
+    literals = {n.value for tree in trees for n in ast.walk(tree) if isinstance(n, ast.Constant)
+                and isinstance(n.value, str) and id(n) not in inside}
     names = set(declared) - {c.name for c in ENGINE_COLUMNS}
     assert not {name for name in names if any(re.search(rf"\b{re.escape(name)}\b", s) for s in literals)}
 
@@ -415,7 +422,7 @@ SWEEP_COLUMNS = [*ENGINE_COLUMNS, Column("ssim", "SSIM (volume)", better="higher
 
 def write_sweep(root: Path, name: str, study: dict, points: list[tuple[str, dict, float | None]],
                 columns: list[Column] = SWEEP_COLUMNS, extra=None) -> Path:
-    """A sweep folder as bench.sweep writes it, with hand-made rows and declared ``columns`` (``ssim`` None: a
+    """A sweep folder as bench.run.sweep writes it, with hand-made rows and declared ``columns`` (``ssim`` None: a
     failed point); ``extra(method, labels, instant)`` gives further values of a row."""
     store = ResultStore.open(root / f"study-{name}", inputs={"study": study, "profile": "quick"})
     for k, (method, labels, ssim) in enumerate(points):
@@ -783,7 +790,7 @@ def test_an_unknown_run_lists_the_runs_and_latest_is_the_newest(results):
 
 
 def test_the_command_line_writes_the_report(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("bench.report.REPORTS_ROOT", None)
+    monkeypatch.setattr("bench.report.page.REPORTS_ROOT", None)
     study = {"name": "views", "title": "Views", "rows": "views", "columns": None, "metric": "ssim", "instant": 0}
     run_dir = write_sweep(tmp_path / "results", "views", study, [("mart", {"views": "10"}, 0.7)])
     assert cli_report("latest", results_root=tmp_path / "results", out=None, progress=False) == 0
@@ -802,7 +809,7 @@ def test_reports_go_into_the_results_folder_that_holds_the_run(tmp_path, capsys,
     """``run --out DIR --report`` and ``report --results DIR`` write DIR/reports/<run-id>/index.html, never
     ./reports; $FIMIC_BENCH_REPORTS (REPORTS_ROOT) replaces DIR/reports; a blocked path is one line, exit 2."""
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr("bench.report.REPORTS_ROOT", None)
+    monkeypatch.setattr("bench.report.page.REPORTS_ROOT", None)
     results = tmp_path / "elsewhere" / "results"
     run_dir = one_point_sweep(results)
     assert cli._then_report(0, run_dir, argparse.Namespace(report=True, out=results, quiet=True)) == 0
@@ -811,9 +818,9 @@ def test_reports_go_into_the_results_folder_that_holds_the_run(tmp_path, capsys,
     assert not (tmp_path / "reports").exists()
     expected.unlink()
     assert cli.main(["report", "latest", "--results", str(results)]) == 0 and expected.is_file()
-    monkeypatch.setattr("bench.report.REPORTS_ROOT", tmp_path / "fixed")
+    monkeypatch.setattr("bench.report.page.REPORTS_ROOT", tmp_path / "fixed")
     assert report.default_report_path(run_dir) == tmp_path / "fixed" / run_dir.name / "index.html"
-    monkeypatch.setattr("bench.report.REPORTS_ROOT", None)
+    monkeypatch.setattr("bench.report.page.REPORTS_ROOT", None)
     shutil.rmtree(results / "reports")
     (results / "reports").write_text("")  # a file where the reports folder goes
     capsys.readouterr()
@@ -892,4 +899,4 @@ def test_chromium_loads_the_page_without_errors_or_network(report_page, tmp_path
                                         (8.40116e-06, "8.4 µs")])
 def test_instants_are_labelled_in_readable_units(t_s, label):
     """The turbulent case's t1 (0.013 δ/U_b) reads 8.4 µs, not 8.40116e-06 s."""
-    assert report._time_label(t_s) == label
+    assert kit.time_label(t_s) == label

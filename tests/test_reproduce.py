@@ -8,8 +8,9 @@ import math
 import pandas as pd
 import pytest
 
-from bench import cli, reproduce
-from bench.errors import BenchError
+from bench import cli
+from bench.run import reproduce
+from bench.core.errors import BenchError
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -134,7 +135,7 @@ def test_the_command_runs_the_plan_and_hands_the_section_to_the_report(monkeypat
         return tmp_path / "index.html"
 
     monkeypatch.setattr(reproduce, "run", fake_run)
-    monkeypatch.setattr("bench.report.write_report", fake_report)
+    monkeypatch.setattr("bench.report.page.write_report", fake_report)
     assert cli.main(["reproduce", "thesis", "--out", str(tmp_path), "--data", str(tmp_path), "--quiet"]) == 0
     assert [sorted((j.method.name, j.dataset.name) for j in p.jobs()) for p in ran] == [sorted(reproduce.THESIS_CASES)]
     (run_dir, sections), = written

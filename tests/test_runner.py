@@ -12,7 +12,6 @@ import subprocess
 import sys
 import textwrap
 import time
-import types
 from pathlib import Path
 
 import numpy as np
@@ -20,20 +19,24 @@ import pandas as pd
 import pytest
 from skimage.metrics import structural_similarity
 
-from bench import cli, files
-from bench import registry as plugin_registry
-from bench.errors import BenchError
-from bench.files import file_hash
-from bench.geometry import FIMicGeometry
-from bench.normalise import normalise_pair
-from bench.problem import Beamlet, EvalGrid, Problem
-from bench.truth import Truth
-from bench import resources
-from bench.resources import ResourceMeter
-from bench.report import list_runs
-from bench.results import (ARTIFACT_SIZE, SCHEMA_VERSION, ResultStore, atomic_write, downsample, has_jobs,
-                           read_results)
-from bench.runner import make_plan, run
+from bench import cli
+from bench.core import files
+from bench.core import registry as plugin_registry
+from bench.core.errors import BenchError
+from bench.core.files import atomic_write, file_hash
+from bench.core.geometry import FIMicGeometry
+from bench.scoring.normalise import normalise_pair
+from bench.core.problem import Beamlet, EvalGrid, Problem
+from bench.core.truth import Truth
+from bench.core import resources
+from bench.core.resources import ResourceMeter
+from bench.store.reader import list_runs
+from bench.store import datasets as dataset_store
+from bench.store import loading
+from bench.store.reader import read_results
+from bench.store.results import ARTIFACT_SIZE, SCHEMA_VERSION, ResultStore, downsample, has_jobs
+from bench.run.plan import make_plan
+from bench.run.runner import run
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -43,8 +46,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from bench.plugins import Method
-from bench.problem import Reconstruction
+from bench.core.plugins import Method
+from bench.core.problem import Reconstruction
 
 CALLS = []  # (method, dataset) of every reconstruct call
 
@@ -201,7 +204,7 @@ class BadIterate(Method):
 DATASETS = '''
 from dataclasses import dataclass
 
-from bench.plugins import Dataset
+from bench.core.plugins import Dataset
 
 
 @dataclass(frozen=True)
@@ -241,7 +244,7 @@ def beamlet_truth(shift_um: float) -> np.ndarray:
 
 
 class FakeStore:
-    """``ensure_dataset`` and ``load_problem`` of bench.dataset_store, counting their calls."""
+    """``ensure_dataset`` and ``load_problem`` of bench.store.datasets, counting their calls."""
 
     def __init__(self) -> None:
         self.ensured: list[tuple[str, dict, str]] = []
@@ -457,8 +460,8 @@ def test_history_at_the_last_iterate_equals_the_result_rows(plugins, tmp_path):
 
 METRIC_FILES = {
     "extra.py": '''
-from bench.columns import Column
-from bench.plugins import Metric
+from bench.core.columns import Column
+from bench.core.plugins import Metric
 
 
 class PeakRatio(Metric):
@@ -470,8 +473,8 @@ class PeakRatio(Metric):
         return {"peak_ratio": float(volume.max() / scoring.truth.volumes[instant].max())}
 ''',
     "undeclared.py": '''
-from bench.columns import Column
-from bench.plugins import Metric
+from bench.core.columns import Column
+from bench.core.plugins import Metric
 
 
 class Undeclared(Metric):
@@ -483,8 +486,8 @@ class Undeclared(Metric):
         return {"declared_one": 1.0, "surprise": 2.0}
 ''',
     "nan_metric.py": '''
-from bench.columns import Column
-from bench.plugins import Metric
+from bench.core.columns import Column
+from bench.core.plugins import Metric
 
 
 class NaNMetric(Metric):
@@ -496,8 +499,8 @@ class NaNMetric(Metric):
         return {"always_nan": float("nan")}
 ''',
     "malformed.py": '''
-from bench.columns import Column
-from bench.plugins import Metric
+from bench.core.columns import Column
+from bench.core.plugins import Metric
 
 
 class Malformed(Metric):
@@ -581,8 +584,9 @@ import os, sys, time
 from pathlib import Path
 
 sys.path.insert(0, {tests!r})
-from bench import registry
-from bench.runner import make_plan, run
+from bench.core import registry
+from bench.run.plan import make_plan
+from bench.run.runner import run
 from test_runner import FakeStore
 
 plugins = registry.discover([Path({plugins!r})], use_entry_points=False)
@@ -676,9 +680,8 @@ def test_results_without_a_manifest_are_refused(tmp_path):
 def command_line(plugins, monkeypatch, tmp_path):
     """``bench.cli.main`` with the test plug-ins and a fake dataset store."""
     store = FakeStore()
-    fake = types.ModuleType("bench.dataset_store")
-    fake.ensure_dataset, fake.load_case = store.ensure_dataset, store.load_case
-    monkeypatch.setitem(sys.modules, "bench.dataset_store", fake)
+    monkeypatch.setattr(dataset_store, "ensure_dataset", store.ensure_dataset)
+    monkeypatch.setattr(loading, "load_case", store.load_case)
     monkeypatch.setattr(plugin_registry, "default_registry", lambda: plugins)
 
     def main(*args: str) -> int:
@@ -741,7 +744,7 @@ def test_unwritable_outputs_exit_2_with_one_line(command_line, capsys, tmp_path,
                      "--out", str(blocker / "index.html")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "report file" in err and "a file is in the way" in err and "--out FILE" in err
-    monkeypatch.setattr("bench.report.REPORTS_ROOT", blocker / "reports")
+    monkeypatch.setattr("bench.report.page.REPORTS_ROOT", blocker / "reports")
     assert command_line("--methods", "exact", "--report") == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and str(blocker / "reports") in err
@@ -796,9 +799,9 @@ def test_the_meter_sees_memory_and_cpu_of_its_block():
 
 
 def test_the_command_line_images_every_dataset_under_lab_unless_told_otherwise():
-    from bench.errors import ParameterError
-    from bench.leaderboard import imaging_conditions
-    from bench.runner import make_plan
+    from bench.core.errors import ParameterError
+    from bench.report.leaderboard import imaging_conditions
+    from bench.run.plan import make_plan
 
     registry = plugin_registry.default_registry()
     for command in (["run"], ["sweep", "study.toml"], ["datasets", "build", "poiseuille"]):

@@ -7,10 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from bench import dataset_store
-from bench.errors import ParameterError
-from bench.flows import StagnationFlow, advect, homann_profile
-from bench.registry import default_registry
+from bench.store import datasets as dataset_store
+from bench.store import loading
+from bench.core.errors import ParameterError
+from bench.simulation.flows import StagnationFlow, advect, homann_profile
+from bench.core.registry import default_registry
 
 A = 350.0  # strain rate, 1/s (dataset default)
 
@@ -81,7 +82,7 @@ def test_stagnation_jet_builds_and_its_truth_moves(tmp_path):
     meta = json.loads((path / "meta.json").read_text())
     assert meta["times_s"] == [0.0, 200e-6] and meta["flow"]["strain_rate_s"] == A
     assert meta["flow"]["boundary_layer_um"] == pytest.approx(53.45, abs=0.01)
-    truth = dataset_store.load_truth(path)
+    truth = loading.load_truth(path)
     t0, t1 = truth.volumes.astype(np.float64)
     assert np.abs(t1 - t0).max() > 0.5
     z = np.linspace(-900, 900, 25)[:-1] + 37.5

@@ -10,8 +10,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from bench import cli, jobs, sweep
-from bench.study import StudyError, load_study
+from bench import cli
+from bench.run import jobs, sweep
+from bench.run.study import StudyError, load_study
 
 ROOT = Path(__file__).resolve().parent.parent
 

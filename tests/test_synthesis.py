@@ -10,11 +10,12 @@ import pytest
 from scipy.signal import peak_widths
 from scipy.special import erf
 
-from bench.beamlets import BeamletArray, sigma_um
-from bench.flows import PoiseuilleFlow, StagnationFlow, SyntheticChannelFlow, advect
-from bench.geometry import FIMicGeometry
-from bench.problem import Beamlet, EvalGrid
-from bench.synthesis import (
+from bench.simulation.beamlets import BeamletArray, sigma_um
+from bench.simulation.channel_turbulence import SyntheticChannelFlow
+from bench.simulation.flows import PoiseuilleFlow, StagnationFlow, advect
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import Beamlet, EvalGrid
+from bench.simulation.synthesis import (
     SynthesisParams,
     convergence_table,
     ground_truth,

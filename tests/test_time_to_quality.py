@@ -4,7 +4,7 @@ import math
 
 import pandas as pd
 
-from bench.time_to_quality import COLUMNS, time_to_quality
+from bench.scoring.time_to_quality import COLUMNS, time_to_quality
 
 
 def test_first_iterate_whose_worst_instant_meets_the_target():

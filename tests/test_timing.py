@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from bench.cli import main
-from bench.errors import BenchError
-from bench.geometry import FIMicGeometry
-from bench.problem import EvalGrid, Problem
-from bench.projector import ShiftAddProjector
-from bench.registry import default_registry
-from bench.resources import THREADING_LAYER, ResourceMeter
-from bench.timing import method_params, time_method
+from bench.core.errors import BenchError
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import EvalGrid, Problem
+from bench.recon.projector import ShiftAddProjector
+from bench.core.registry import default_registry
+from bench.core.resources import THREADING_LAYER, ResourceMeter
+from bench.run.timing import method_params, time_method
 
 GEOMETRY = FIMicGeometry.default().binned(8).subset([4, 10, 16])
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from bench.errors import BenchError, DatasetError, ParameterError
-from bench.geometry import FIMicGeometry
+from bench.core.errors import BenchError, DatasetError, ParameterError
+from bench.core.geometry import FIMicGeometry
 from bench.neural.render import render
 from bench.neural.train import TrainingData, TrainingDiverged
-from bench.problem import EvalGrid, Problem
-from bench.registry import discover, ROOT
+from bench.core.problem import EvalGrid, Problem
+from bench.core.registry import discover, ROOT
 
 SIGMA_UM = 90.0 / (2 * math.sqrt(2 * math.log(2)))
 BEAMLETS_UM = ((-250.0, 100.0), (250.0, -150.0))

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter, shift
 
-from bench.errors import ParameterError
-from bench.problem import Beamlet, EvalGrid
-from bench.velocity import CorrelationSettings, beamlet_displacements, match_window, velocity_errors
+from bench.core.errors import ParameterError
+from bench.core.problem import Beamlet, EvalGrid
+from bench.scoring.velocity import CorrelationSettings, beamlet_displacements, match_window, velocity_errors
 
 FWHM_UM = 90.0
 SIGMA_UM = FWHM_UM / 2.3548
@@ -64,7 +64,7 @@ def test_sign_convention_positive_x_and_negative_y():
 def test_masked_correlation_is_opencv_ccoeff_normed_inside_the_slice():
     import cv2
 
-    from bench.velocity import _masked_normed_correlation
+    from bench.scoring.velocity import _masked_normed_correlation
 
     rng = np.random.default_rng(2)
     search = gaussian_filter(rng.random((50, 50)), 2).astype(np.float32)

@@ -1,4 +1,4 @@
-"""FluidNeRF neural fields for the FIMic (thesis §3.1, DESIGN.md §5).
+"""FluidNeRF neural fields for the FIMic (thesis §3.1, docs/architecture.md §5).
 
 A field E(x, y, z, t) ≥ 0 (:mod:`~bench.neural.field`: position encoded by a
 multiresolution hash grid, :mod:`~bench.neural.hash_encoding` and its compiled
@@ -13,7 +13,8 @@ method plug-ins ``methods/hash.py`` and ``methods/fourier.py`` build on
 
 from bench.neural.field import NeuralField, seeded_field
 from bench.neural.fourier_encoding import FourierEncoding
-from bench.neural.hash_encoding import HashEncoding, HashGridLayout, make_hash_encoding, resolve_implementation
+from bench.neural.hash_encoding import HashEncoding, make_hash_encoding, resolve_implementation
+from bench.neural.hash_grid import HashGridLayout
 from bench.neural.method import FieldParams, NeuralMethod
 from bench.neural.train import TrainingData, TrainingDiverged, TrainingParams, train_field
 

@@ -1,7 +1,7 @@
 """Fourier positional encoding of the FluidNeRF baseline (Kelly & Thurow).
 
 enc(x) = [x, sin(2^k·π·x), cos(2^k·π·x)] for k = 0 … K − 1 and each of the
-three coordinates of x ∈ [0, 1]³, K = 12 by default (DESIGN.md §5): 3 + 6K
+three coordinates of x ∈ [0, 1]³, K = 12 by default (docs/architecture.md §5): 3 + 6K
 features.
 
 References

@@ -19,7 +19,7 @@ import functools
 import numpy as np
 import torch
 
-from bench.neural.hash_encoding import PRIMES, UINT32_MASK, HashGridLayout
+from bench.neural.hash_grid import PRIMES, UINT32_MASK, HashGridLayout
 
 try:
     import numba

@@ -7,11 +7,11 @@ from typing import Callable
 
 from torch import nn
 
-from bench.errors import ParameterError
+from bench.core.errors import ParameterError
 from bench.neural.field import seeded_field
 from bench.neural.train import TrainingParams, train_field
-from bench.plugins import Method, MonitorCallback
-from bench.problem import Problem, Reconstruction
+from bench.core.plugins import Method, MonitorCallback
+from bench.core.problem import Problem, Reconstruction
 
 
 @dataclass(frozen=True)

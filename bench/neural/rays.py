@@ -1,7 +1,7 @@
 """Orthographic rays of the FIMic elemental-image pixels and their samples in the box.
 
 The ray of pixel (u, v) of view n is ``r(z) = o + z·d`` with ``o = (x0, y0, 0)``
-from :meth:`bench.geometry.FIMicGeometry.ray` and ``d = (−a_x, −a_y, 1)``, the
+from :meth:`bench.core.geometry.FIMicGeometry.ray` and ``d = (−a_x, −a_y, 1)``, the
 direction straight from the affine calibration (thesis Eq. 3.1), so the ray
 parameter is the depth z in µm. With this parameterisation the rendered line
 integral ∫E dz is what the orthographic FIMic records: every point of the
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bench.geometry import FIMicGeometry, View
+from bench.core.geometry import FIMicGeometry, View
 
 
 def view_direction(view: View) -> np.ndarray:

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from scipy.ndimage import binary_dilation
 
-from bench.geometry import FIMicGeometry
-from bench.problem import EvalGrid
+from bench.core.geometry import FIMicGeometry
+from bench.core.problem import EvalGrid
 
 OCCUPANCY_SIDE = 64  # coarse occupancy voxels per axis
 OCCUPANCY_LEVEL = 0.05  # a view "sees light" above this fraction of its brightest pixel

@@ -22,11 +22,10 @@ whole eval grid goes to the engine's monitor, which scores it (the method
 never sees the truth). ``wall_s`` counts training time only (evaluation
 excluded; its total is ``info["eval_s"]``).
 
-With a checkpoint folder the state (model, optimiser, scheduler, sampling RNG,
-iteration, history, elapsed time) is saved atomically at every evaluation
-and when training stops, in a file named after a fingerprint of the
-parameters and the problem; a later run with the same inputs resumes from
-it and continues the same loss curve. A non-finite loss (or parameters)
+With a checkpoint folder the state (:class:`bench.neural.checkpoint.TrainingState`)
+is saved atomically at every evaluation and when training stops, in a file
+named after a fingerprint of the parameters and the problem; a later run with
+the same inputs resumes from it and continues the same loss curve. A non-finite loss (or parameters)
 stops training without overwriting the last good checkpoint and raises
 :class:`TrainingDiverged`.
 """
@@ -34,8 +33,6 @@ stops training without overwriting the last good checkpoint and raises
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -49,13 +46,13 @@ from skimage.metrics import structural_similarity
 from torch import nn
 from tqdm.auto import tqdm
 
-from bench.errors import BenchError, DatasetError, ParameterError
+from bench.core.errors import BenchError, DatasetError, ParameterError
 from bench.neural.field import NeuralField
 from bench.neural.rays import RayTable
 from bench.neural.render import render
 from bench.neural.sampling import DepthProposal, RaySampler, occupancy_from_images
-from bench.problem import EvalGrid, Problem, Reconstruction
-from bench.results import atomic_write
+from bench.core.problem import EvalGrid, Problem, Reconstruction
+from bench.neural.checkpoint import Checkpoint, TrainingState
 
 HOLDOUT_MAX_SIDE = 32  # held-out sub-image side per EI, px
 RENDER_CHUNK_RAYS = 4096
@@ -63,8 +60,6 @@ GRID_CHUNK_POINTS = 1 << 18
 # Adam as in instant-NGP (Müller et al. 2022): β₂ = 0.99, ε = 1e-15; the same for every encoding.
 ADAM_BETAS = (0.9, 0.99)
 ADAM_EPS = 1e-15
-# Parameters that do not change the training trajectory, left out of the checkpoint fingerprint.
-NOT_FINGERPRINTED = ("time_budget_s", "checkpoint_dir", "eval_every")
 
 
 class TrainingDiverged(BenchError):
@@ -304,23 +299,23 @@ def training_step(
     return loss.detach(), squared.detach(), instants
 
 
-# --------------------------------------------------------------- checkpoint
-def fingerprint(method: str, params: Any, problem: Problem, implementation: str) -> str:
-    """Hash of everything that determines the training trajectory."""
-    settings = {k: v for k, v in dataclasses.asdict(params).items() if k not in NOT_FINGERPRINTED}
-    h = hashlib.sha256(json.dumps({"method": method, "params": settings, "implementation": implementation},
-                                  sort_keys=True, default=str).encode())
-    h.update(np.ascontiguousarray(problem.images, dtype=np.float32).tobytes())
-    h.update(np.asarray(problem.times_s, dtype=np.float64).tobytes())
-    geometry = problem.geometry
-    h.update(json.dumps([geometry.view_numbers, geometry.px_per_um, geometry.binning,
-                         [dataclasses.astuple(v) for v in geometry.used_views],
-                         problem.eval_grid.bounds_um, problem.eval_grid.shape]).encode())
-    return h.hexdigest()[:16]
-
-
 def _finite(model: nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+
+def _proposal(problem: Problem, params: TrainingParams, device: torch.device) -> DepthProposal | None:
+    """The depth proposal of ``depth_sampling = "occupancy"`` (the images' back-projected occupancy), else None."""
+    if params.depth_sampling != "occupancy":
+        return None
+    occupancy = occupancy_from_images(problem.geometry, problem.images, problem.eval_grid.bounds_um)
+    return DepthProposal(torch.from_numpy(occupancy.astype(np.float32)).to(device), problem.eval_grid.bounds_um)
+
+
+def _per_instant_loss(squared: torch.Tensor, instants: torch.Tensor, n_instants: int) -> np.ndarray:
+    """Mean squared error of the step's rays per instant (0 for an instant the step drew no ray of)."""
+    total = torch.zeros(n_instants, device=squared.device).index_add_(0, instants, squared)
+    counts = torch.bincount(instants, minlength=n_instants).clamp(min=1)
+    return (total / counts).cpu().numpy()
 
 
 # ----------------------------------------------------------------- training
@@ -350,116 +345,90 @@ def train_field(
     field.set_output_level(float(data.targets[:, data.train_pixels].mean()))
     field = field.to(device)
     optimizer = make_optimizer(field, params.learning_rate)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=params.lr_decay ** (1.0 / params.iterations))
-    generator = torch.Generator().manual_seed(params.seed + 1)
+    state = TrainingState(
+        model=field, optimizer=optimizer,
+        scheduler=torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=params.lr_decay ** (1.0 / params.iterations)),
+        generator=torch.Generator().manual_seed(params.seed + 1),
+    )
     sampler = (RaySampler.by_intensity(data.targets, data.train_pixels, params.uniform_fraction)
                if params.ray_sampling == "intensity" else None)
-    proposal = None
-    if params.depth_sampling == "occupancy":
-        occupancy = occupancy_from_images(problem.geometry, problem.images, problem.eval_grid.bounds_um)
-        proposal = DepthProposal(torch.from_numpy(occupancy.astype(np.float32)).to(device),
-                                 problem.eval_grid.bounds_um)
-    rows: list[dict[str, float]] = []
-    iteration, train_s = 0, 0.0
-
-    checkpoint = None
-    resumed_from = None
-    if params.checkpoint_dir is not None:
-        checkpoint = Path(params.checkpoint_dir) / f"{method}-{fingerprint(method, params, problem, implementation)}.pt"
-        if checkpoint.exists():
-            state = torch.load(checkpoint, map_location=device, weights_only=True)
-            field.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
-            generator.set_state(state["generator"])
-            iteration, train_s, rows = state["iteration"], state["train_s"], list(state["history"])
-            resumed_from = iteration
-
-    def save() -> None:
-        if checkpoint is not None:
-            state = {"model": field.state_dict(), "optimizer": optimizer.state_dict(),
-                     "scheduler": scheduler.state_dict(), "generator": generator.get_state(),
-                     "iteration": iteration, "train_s": train_s, "history": rows}
-            atomic_write(checkpoint, lambda path: torch.save(state, path))
-
+    proposal = _proposal(problem, params, device)
+    checkpoint = Checkpoint.of(params.checkpoint_dir, method, params, problem, implementation)
+    resumed_from = checkpoint.restore(state, device)
     eval_s = 0.0
-
-    def evaluate() -> None:
-        nonlocal eval_s
-        start = time.perf_counter()
-        field.eval()
-        projection = holdout_metrics(field, data, params.samples)
-        for instant, values in enumerate(projection):
-            rows[-data.n_instants + instant].update(values)
-        if monitor is not None:
-            monitor(iteration, volumes_now)
-        field.train()
-        eval_s += time.perf_counter() - start
 
     def volumes_now() -> np.ndarray:
         return np.stack([
             evaluate_grid(field, problem.eval_grid, float(t), device) for t in data.times.tolist()
         ]).astype(np.float32) * np.float32(data.image_scale)
 
-    instants_index = torch.arange(data.n_instants, device=device)
+    def evaluate() -> None:
+        nonlocal eval_s
+        start = time.perf_counter()
+        field.eval()
+        for instant, values in enumerate(holdout_metrics(field, data, params.samples)):
+            state.rows[-data.n_instants + instant].update(values)
+        if monitor is not None:
+            monitor(state.iteration, volumes_now)
+        field.train()
+        eval_s += time.perf_counter() - start
+
+    def diverged(reason: str) -> TrainingDiverged:
+        return _diverged(reason, problem, state.rows, state.iteration, params, checkpoint.kept)
+
     calls = 0
     stopped = "completed"
-    bar = tqdm(total=params.iterations, initial=iteration, desc=method, disable=not show_progress, leave=False)
+    bar = tqdm(total=params.iterations, initial=state.iteration, desc=method, disable=not show_progress, leave=False)
     try:
-        while iteration < params.iterations:
+        while state.iteration < params.iterations:
             if stop_after is not None and calls >= stop_after:
                 stopped = "stop_after"
                 break
-            if params.time_budget_s is not None and train_s >= params.time_budget_s:
+            if params.time_budget_s is not None and state.train_s >= params.time_budget_s:
                 stopped = "time_budget"
                 break
             start = time.perf_counter()
             lr = optimizer.param_groups[0]["lr"]
-            loss, squared, instants = training_step(field, optimizer, data, params.rays, params.samples, generator,
-                                                    sampler, proposal)
+            loss, squared, instants = training_step(field, optimizer, data, params.rays, params.samples,
+                                                    state.generator, sampler, proposal)
             if not bool(torch.isfinite(loss)):
-                reason = f"training loss became {loss.item()} at iteration {iteration + 1}"
-                raise _diverged(reason, problem, rows, iteration, params, checkpoint)
-            scheduler.step()
-            per_instant = torch.zeros(data.n_instants, device=device).index_add_(0, instants, squared)
-            counts = torch.bincount(instants, minlength=data.n_instants).clamp(min=1)
-            per_instant = (per_instant / counts).cpu().numpy()
-            iteration += 1
+                raise diverged(f"training loss became {loss.item()} at iteration {state.iteration + 1}")
+            state.scheduler.step()
+            per_instant = _per_instant_loss(squared, instants, data.n_instants)
+            state.iteration += 1
             calls += 1
-            train_s += time.perf_counter() - start
-            for instant in instants_index.tolist():
-                rows.append({"instant": instant, "iteration": iteration, "wall_s": train_s,
-                             "loss": float(per_instant[instant]), "lr": lr})
-            if iteration % params.eval_every == 0 or iteration == params.iterations:
+            state.train_s += time.perf_counter() - start
+            state.rows.extend({"instant": instant, "iteration": state.iteration, "wall_s": state.train_s,
+                               "loss": float(per_instant[instant]), "lr": lr} for instant in range(data.n_instants))
+            if state.iteration % params.eval_every == 0 or state.iteration == params.iterations:
                 if not _finite(field):
-                    reason = f"a network parameter became NaN or infinite at iteration {iteration}"
-                    raise _diverged(reason, problem, rows, iteration, params, checkpoint)
+                    raise diverged(f"a network parameter became NaN or infinite at iteration {state.iteration}")
                 evaluate()
-                save()
+                checkpoint.save(state)
             if (params.time_budget_s is not None and calls == 1 and resumed_from is None
-                    and train_s > params.time_budget_s and iteration < params.iterations):
+                    and state.train_s > params.time_budget_s and state.iteration < params.iterations):
                 raise ParameterError(
                     f"time_budget_s={params.time_budget_s:g} s is too small: one training iteration took "
-                    f"{train_s:.2f} s; allow at least {10 * train_s:.0f} s or lower rays/samples"
+                    f"{state.train_s:.2f} s; allow at least {10 * state.train_s:.0f} s or lower rays/samples"
                 )
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.3e}")
             if progress is not None:
-                progress(iteration, params.iterations)
+                progress(state.iteration, params.iterations)
     finally:
         bar.close()
     if stopped != "completed" and _finite(field):
-        if rows and "proj_ssim" not in rows[-1]:
+        if state.rows and "proj_ssim" not in state.rows[-1]:
             evaluate()
-        save()
+        checkpoint.save(state)
 
     start = time.perf_counter()
     volumes = volumes_now()
     eval_s += time.perf_counter() - start
-    info = _info(data, params, implementation, checkpoint, resumed_from, field)
-    info.update({"stopped": stopped, "train_s": train_s, "eval_s": eval_s,
-                 "seconds_per_iteration": train_s / iteration if iteration else float("nan")})
-    return Reconstruction(volumes=volumes, history=_history(rows), iterations=iteration,
+    info = _info(data, params, implementation, checkpoint.path, resumed_from, field)
+    info.update({"stopped": stopped, "train_s": state.train_s, "eval_s": eval_s,
+                 "seconds_per_iteration": state.train_s / state.iteration if state.iteration else float("nan")})
+    return Reconstruction(volumes=volumes, history=_history(state.rows), iterations=state.iteration,
                           device=str(device), info=info)
 
 
@@ -486,8 +455,7 @@ def _info(data: TrainingData, params: TrainingParams, implementation: str, check
 
 
 def _diverged(reason: str, problem: Problem, rows: list[dict[str, float]], iteration: int,
-              params: TrainingParams, checkpoint: Path | None) -> TrainingDiverged:
-    kept = checkpoint if checkpoint is not None and checkpoint.exists() else None
+              params: TrainingParams, kept: Path | None) -> TrainingDiverged:
     volumes = np.full((problem.n_instants, *problem.eval_grid.shape), np.nan, dtype=np.float32)
     info = {"failed": True, "reason": reason, "checkpoint": None if kept is None else str(kept)}
     reconstruction = Reconstruction(volumes=volumes, history=_history(rows), iterations=iteration,

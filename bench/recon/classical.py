@@ -1,0 +1,215 @@
+"""Shared frame of the classical (voxel, iterative) methods: MART, SART and RLD.
+
+A classical method reconstructs every instant independently on the grid of a
+:class:`bench.recon.projector.ShiftAddProjector` (lateral pitch = object-space pixel
+size), the instants in lockstep (iteration k of every instant before
+iteration k + 1), so each iterate is a whole stack the engine can score,
+velocity included. The result is resampled trilinearly onto the problem's eval
+grid (docs/architecture.md §4). A method only says how it starts
+(:meth:`ClassicalMethod.start`) and how one iteration, a sweep over all views,
+updates the volume (:meth:`ClassicalMethod.iterate`).
+
+History columns (the method's own diagnostics): ``instant``, ``iteration``
+(0 = the start volume), ``wall_s`` (solver time of all instants so far),
+``residual`` = ‖b − A·x‖ / ‖b‖ over all views. Every ``eval_every``
+iterations and at the last one, the resampled stack goes to the engine's
+monitor, which scores it.
+
+The projector sums voxels without a Δz factor, so a reconstructed voxel
+holds intensity per slice: the scale of the volume depends on ``nz`` (metrics
+normalise it away).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, ClassVar
+
+import numpy as np
+import pandas as pd
+from numba import njit, prange
+from scipy.ndimage import affine_transform
+
+from bench.core.errors import DatasetError, ParameterError
+from bench.core.geometry import FIMicGeometry
+from bench.core.plugins import Method, MonitorCallback
+from bench.core.problem import DEFAULT_BOUNDS_UM, EvalGrid, Problem, Reconstruction
+from bench.recon.projector import ShiftAddProjector
+
+
+
+@dataclass(frozen=True)
+class ClassicalParams:
+    """Parameters shared by MART, SART and RLD (defaults: the paper profile).
+
+    The thesis gives no settings for the classical methods; each method's
+    defaults follow its usual literature values.
+    """
+
+    iterations: int = 10
+    """Sweeps over all views per instant (≥ 1)."""
+    relaxation: float = 1.0
+    """Step factor (MART μ, SART λ, RLD exponent), dimensionless, in (0, bound)."""
+    time_budget_s: float | None = None
+    """Stop once the solver time of all instants together exceeds this, s (None: no budget)."""
+    nz: int | None = None
+    """Reconstruction slices along z (None: isotropic voxels, z pitch ≈ lateral pitch)."""
+    eval_every: int = 1
+    """Hand the volumes to the engine's monitor for scoring every this many iterations."""
+
+    # Upper bound of ``relaxation`` and whether it is allowed itself.
+    relaxation_bound: ClassVar[tuple[float, bool]] = (2.0, False)
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1:
+            raise ParameterError(f"iterations must be ≥ 1, not {self.iterations}")
+        bound, inclusive = self.relaxation_bound
+        within = self.relaxation <= bound if inclusive else self.relaxation < bound
+        if not (math.isfinite(self.relaxation) and self.relaxation > 0 and within):
+            interval = f"(0, {bound:g}{']' if inclusive else ')'}"
+            raise ParameterError(f"relaxation must lie in {interval}, not {self.relaxation}")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ParameterError(f"time_budget_s must be > 0 s or None, not {self.time_budget_s}")
+        if self.nz is not None and self.nz < 1:
+            raise ParameterError(f"nz must be ≥ 1 slices or None (isotropic), not {self.nz}")
+        if self.eval_every < 1:
+            raise ParameterError(f"eval_every must be ≥ 1 iterations, not {self.eval_every}")
+
+
+def isotropic_nz(geometry: FIMicGeometry, bounds_um=DEFAULT_BOUNDS_UM) -> int:
+    """Slices that make the z pitch closest to the lateral pitch ``geometry.um_per_px``."""
+    z0, z1 = bounds_um[2]
+    return max(1, round((z1 - z0) / geometry.um_per_px))
+
+
+def resample(volume: np.ndarray, source: EvalGrid, target: EvalGrid) -> np.ndarray:
+    """Trilinear resampling of ``volume`` on ``source`` to the voxel centres of ``target``.
+
+    Outside the source grid the volume is 0 (interpolation towards 0 over the
+    last half voxel, ``mode='grid-constant'``).
+    """
+    scale, offset = [], []
+    for axis, ds, dt in zip("zyx", source.spacing_um[::-1], target.spacing_um[::-1]):
+        scale.append(dt / ds)
+        offset.append((target.axis_um(axis)[0] - source.axis_um(axis)[0]) / ds)
+    return affine_transform(
+        np.asarray(volume, dtype=np.float32), np.array(scale), offset=offset, output_shape=target.shape,
+        order=1, mode="grid-constant", cval=0.0, prefilter=False,
+    )
+
+
+def projection_residual(projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray) -> float:
+    """‖b − A·x‖ / ‖b‖ over all views (0 when both vanish)."""
+    b = images.astype(np.float64)
+    # Sums of squares, not np.linalg.norm: BLAS threads fight numba's on few cores.
+    diff = math.sqrt(np.square(b - projector.forward(volume)).sum())
+    norm = math.sqrt(np.square(b).sum())
+    return diff / norm if norm > 0 else diff
+
+
+def uniform_level(projector: ShiftAddProjector, images: np.ndarray) -> float:
+    """Constant voxel value whose projections carry the measured total intensity, Σb / Σ(A·1)."""
+    seen = float(projector.ones_forward.sum(dtype=np.float64))
+    return float(images.sum(dtype=np.float64)) / seen if seen > 0 else 0.0
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def multiplicative_update(volume, back, inv_sensitivity, lam):  # pragma: no cover - compiled
+    """volume ← volume · (back · inv_sensitivity)^λ, elementwise over flat arrays (RLD's update).
+
+    Compiled here, in an importable engine module, not in a plug-in file: numba's cache records the module a
+    kernel was compiled in, and a plug-in file is loaded under a name of the registry's own."""
+    for i in prange(volume.size):
+        factor = back[i] * inv_sensitivity[i]
+        volume[i] *= factor if lam == 1 else factor ** lam
+
+
+def reciprocal(a: np.ndarray) -> np.ndarray:
+    """1/a where a > 0, else 0, as float32: the inverse sensitivities and ray weights of SART and RLD."""
+    a = np.asarray(a, dtype=np.float32)
+    return np.divide(1, a, out=np.zeros(a.shape, dtype=np.float32), where=a > 0)
+
+
+class ClassicalMethod(Method):
+    """A voxel method iterating on the shift-and-add projector; subclasses define the update."""
+
+    Params: ClassVar[type] = ClassicalParams
+
+    @property
+    def psf_sigma_px(self) -> float:
+        """Gaussian PSF of the projector's forward model, EI px (0 unless a method models one)."""
+        return 0.0
+
+    def projector(self, problem: Problem) -> ShiftAddProjector:
+        """The projector of ``problem``: its geometry and measurement box, ``nz`` slices."""
+        bounds = problem.eval_grid.bounds_um
+        nz = self.params.nz if self.params.nz is not None else isotropic_nz(problem.geometry, bounds)
+        return ShiftAddProjector(
+            problem.geometry, nz, bounds_um=bounds, psf_sigma_px=self.psf_sigma_px
+        )
+
+    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, Any]:
+        """Start volume (nz, ny, nx) float32 and the state ``iterate`` reuses."""
+        raise NotImplementedError
+
+    def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: Any) -> np.ndarray:
+        """One sweep over all views; may update ``volume`` in place; returns it."""
+        raise NotImplementedError
+
+    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
+                    monitor: MonitorCallback | None = None) -> Reconstruction:
+        """Reconstruct every instant of ``problem.images`` independently, in lockstep (module docstring)."""
+        p = self.params
+        projector = self.projector(problem)
+        if problem.images.shape[1:] != projector.image_shape:
+            raise DatasetError(
+                f"images are {problem.images.shape[1:]} (views, h, w) but the geometry gives "
+                f"{projector.image_shape}: bin the EIs as geometry.binning = {problem.geometry.binning} says"
+            )
+        images = [np.ascontiguousarray(problem.images[i], dtype=np.float32) for i in range(problem.n_instants)]
+        rows: list[dict[str, float]] = []
+
+        def on_eval_grid(volumes: list[np.ndarray]) -> np.ndarray:
+            return np.stack([resample(v, projector.grid, problem.eval_grid) for v in volumes])
+
+        def record(iteration: int, volumes: list[np.ndarray], wall_s: float, last: bool) -> None:
+            for instant, volume in enumerate(volumes):
+                rows.append({"instant": instant, "iteration": iteration, "wall_s": wall_s,
+                             "residual": projection_residual(projector, volume, images[instant])})
+            if monitor is not None and (iteration % p.eval_every == 0 or last):
+                monitor(iteration, lambda: on_eval_grid(volumes))
+
+        tic = time.perf_counter()
+        started = [self.start(projector, b) for b in images]
+        volumes, states = [v for v, _ in started], [s for _, s in started]
+        wall_s = time.perf_counter() - tic
+        record(0, volumes, wall_s, last=False)
+        iteration = 0
+        while iteration < p.iterations:
+            tic = time.perf_counter()
+            volumes = [self.iterate(projector, v, b, s) for v, b, s in zip(volumes, images, states)]
+            wall_s += time.perf_counter() - tic
+            iteration += 1
+            out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s
+            last = iteration == p.iterations or out_of_time
+            record(iteration, volumes, wall_s, last)
+            if progress is not None:
+                progress(iteration, p.iterations)
+            if last:
+                break
+        if progress is not None and iteration < p.iterations:
+            progress(p.iterations, p.iterations)
+        return Reconstruction(
+            volumes=on_eval_grid(volumes),
+            history=pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual"]),
+            iterations=iteration,
+            device="cpu",
+            info={
+                "recon_shape": list(projector.shape),
+                "recon_spacing_um": list(projector.grid.spacing_um),
+                "psf_sigma_px": projector.psf_sigma_px,
+                "stopped_by_time_budget": iteration < p.iterations,
+            },
+        )

@@ -1,0 +1,1 @@
+"""Running benchmarks: plans, jobs, the runner, studies, sweeps, timing and reproductions."""

@@ -1,0 +1,285 @@
+"""The engine's scoring: every metric on every iterate a method reports and on its final volumes.
+
+The pattern is benchopt's Objective: a method never sees how it is scored.
+It hands its current volumes to a :class:`Monitor` (the ``monitor`` argument
+of ``reconstruct``) at its own evaluation cadence; the :class:`Evaluator`,
+which alone holds the :class:`bench.core.truth.Truth`, scores them with the same
+metric plug-ins that score the final result, so a convergence history and its
+result row come from one code path.
+
+Each metric declares its columns (:mod:`bench.core.columns`). A metric whose
+declaration is malformed, that returns an undeclared column, a non-number or
+a NaN where it declared a number, or that raises, is reported with its file
+and skipped for the rest of the job; the other metrics still run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from bench.core.columns import ENGINE_COLUMNS, Column, as_columns
+from bench.core.errors import ParameterError
+from bench.scoring.normalise import normalise_pair
+from bench.core.plugins import Volumes
+from bench.core.problem import Problem
+from bench.scoring.quality import SSIM_SIGMA, ssim_map
+from bench.core.truth import Truth
+
+
+class IterateError(ValueError):
+    """An iterate handed to the monitor is not a volume stack on the eval grid."""
+
+
+def check_volumes(volumes: Any, problem: Problem, what: str = "volumes") -> np.ndarray:
+    """``volumes`` as an array (instants, nz, ny, nx) of finite values; IterateError otherwise."""
+    expected = (problem.n_instants, *problem.eval_grid.shape)
+    if not isinstance(volumes, np.ndarray) or volumes.shape != expected:
+        shape = getattr(volumes, "shape", type(volumes).__name__)
+        raise IterateError(f"{what} have shape {shape}; expected {expected} (instants, nz, ny, nx) as a numpy array")
+    bad = int(np.count_nonzero(~np.isfinite(volumes)))
+    if bad:
+        raise IterateError(f"{what} hold {bad} NaN or infinite voxels of {volumes.size}")
+    return volumes
+
+
+def plugin_file(obj: Any) -> str:
+    """The source file of a plug-in instance or class (``?`` when unknown)."""
+    try:
+        return inspect.getsourcefile(obj if inspect.isclass(obj) else type(obj)) or "?"
+    except TypeError:
+        return "?"
+
+
+@dataclass
+class Scoring:
+    """What a metric sees while scoring one stack of volumes: the problem, the truth, shared steps
+    (the :class:`bench.core.plugins.Scoring` protocol)."""
+
+    problem: Problem
+    truth: Truth
+    volumes: np.ndarray
+    _pairs: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
+    _maps: dict[tuple[int, str, float], np.ndarray | None] = field(default_factory=dict, repr=False)
+
+    @property
+    def grid(self):
+        return self.problem.eval_grid
+
+    def normalised(self, instant: int, method: str) -> tuple[np.ndarray, np.ndarray]:
+        """``normalise_pair(volume, truth, method)`` of one instant, computed once per scoring."""
+        key = (instant, method)
+        if key not in self._pairs:
+            truth = self.truth.volumes[instant] if self.truth.volumes is not None else self.volumes[instant]
+            self._pairs[key] = normalise_pair(self.volumes[instant], truth, method)
+        return self._pairs[key]
+
+    def ssim_map(self, instant: int, method: str, sigma: float = SSIM_SIGMA) -> np.ndarray | None:
+        """:func:`bench.scoring.quality.ssim_map` of the normalised pair, computed once per scoring."""
+        key = (instant, method, sigma)
+        if key not in self._maps:
+            self._maps[key] = ssim_map(*self.normalised(instant, method), sigma=sigma)
+        return self._maps[key]
+
+    def mask(self, instant: int) -> np.ndarray:
+        """The truth's beamlet mask of ``instant`` (:meth:`Truth.beamlet_mask`)."""
+        return self.truth.beamlet_mask(instant, self.grid)
+
+
+def over_pairs_with_floor(volumes: np.ndarray, scoring: Scoring,
+                          pair_table: Callable[[np.ndarray, int], pd.DataFrame],
+                          errors: Callable[[pd.DataFrame], Mapping[str, float]]) -> tuple[dict[str, float], pd.DataFrame]:
+    """A pair metric's values on the reconstruction and, prefixed ``truth_``, on the truth itself (the floor of
+    the estimator): ``pair_table(stack, i)`` measures instant i → i + 1 of a stack, ``errors`` scores the
+    concatenated table of every consecutive pair. The returned table has ``pair`` and ``source`` columns."""
+    values: dict[str, float] = {}
+    tables = []
+    for source, stack in (("recon", volumes), ("truth", scoring.truth.volumes)):
+        if stack is None:
+            continue
+        table = pd.concat([pair_table(stack, i).assign(pair=i) for i in range(scoring.problem.n_instants - 1)],
+                          ignore_index=True)
+        prefix = "" if source == "recon" else "truth_"
+        values.update({prefix + k: v for k, v in errors(table).items()})
+        tables.append(table.assign(source=source))
+    return values, pd.concat(tables, ignore_index=True)
+
+
+@dataclass
+class Scores:
+    """Values of one scored stack: per instant (instant and pair columns) and the metrics' tables."""
+
+    per_instant: list[dict[str, float]]
+    tables: dict[str, pd.DataFrame]
+
+
+class Evaluator:
+    """Holds the truth and the metrics of a job; scores volume stacks.
+
+    ``warnings`` collects one line per skipped metric (name, file, reason).
+    """
+
+    def __init__(self, metrics: Sequence[Any], problem: Problem, truth: Truth) -> None:
+        self.problem, self.truth = problem, truth
+        self.warnings: list[str] = []
+        self.declared: dict[str, tuple[Column, ...]] = {}
+        self.metrics: list[Any] = []
+        taken = {c.name for c in ENGINE_COLUMNS}
+        for metric in metrics:
+            if metric.needs_ground_truth and truth.volumes is None:
+                continue
+            try:
+                columns = as_columns(metric.columns())
+                wrong = [c.name for c in columns if c.scope != metric.scope]
+                if wrong:
+                    raise ParameterError(f"columns {', '.join(wrong)} do not have the metric's scope {metric.scope!r}")
+                clash = sorted(taken & {c.name for c in columns})
+                if clash:
+                    raise ParameterError(f"columns {', '.join(clash)} are already declared by another metric")
+            except Exception as exc:
+                self._skip(metric, f"malformed column declaration: {exc}")
+                continue
+            taken |= {c.name for c in columns}
+            self.declared[metric.name] = columns
+            self.metrics.append(metric)
+
+    @property
+    def columns(self) -> tuple[Column, ...]:
+        """Every column this job can write: the engine's, then each metric's."""
+        return ENGINE_COLUMNS + tuple(c for m in self.metrics for c in self.declared[m.name])
+
+    def _skip(self, metric: Any, reason: str) -> None:
+        self.warnings.append(f"metric {metric.name} ({plugin_file(metric)}): {reason}; skipped")
+        if metric in self.metrics:
+            self.metrics.remove(metric)
+
+    def _checked(self, metric: Any, values: Any) -> dict[str, float]:
+        """``values`` checked against the metric's declaration (ParameterError when they do not fit)."""
+        if not isinstance(values, Mapping):
+            raise ParameterError(f"returned {type(values).__name__}, not a mapping of column → value")
+        declared = {c.name: c for c in self.declared[metric.name]}
+        undeclared = sorted(set(values) - set(declared))
+        if undeclared:
+            raise ParameterError(f"returned undeclared column(s) {', '.join(map(str, undeclared))}")
+        out = {}
+        for name, value in values.items():
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ParameterError(f"column {name} is {type(value).__name__}, not a number")
+            value = float(value)
+            if math.isnan(value) and not declared[name].nan_ok:
+                raise ParameterError(f"column {name} is NaN but was declared a number (set nan_ok=True if undefined values are expected)")
+            out[name] = value
+        return out
+
+    def _run(self, metric: Any, compute: Callable[[], Any]) -> Any:
+        try:
+            return compute()
+        except Exception as exc:
+            self._skip(metric, f"{type(exc).__name__}: {exc}")
+            return None
+
+    def score(self, volumes: np.ndarray) -> Scores:
+        """Every metric's values on ``volumes`` (instants, nz, ny, nx)."""
+        scoring = Scoring(self.problem, self.truth, volumes)
+        per_instant: list[dict[str, float]] = [{} for _ in range(self.problem.n_instants)]
+        tables: dict[str, pd.DataFrame] = {}
+        for metric in list(self.metrics):
+            if metric.scope == "instant":
+                found = []
+                for i in range(self.problem.n_instants):
+                    found.append(self._run(metric, lambda i=i: self._checked(metric, metric.compute(volumes[i],
+                                                                                                      scoring, i))))
+                    if metric not in self.metrics:  # skipped: no partial rows, one warning
+                        break
+                else:
+                    for values, row in zip(found, per_instant):
+                        row.update(values)
+            else:
+                result = self._run(metric, lambda: metric.compute_pair(volumes, scoring))
+                if result is None:
+                    continue
+                values, table = result
+                values = self._run(metric, lambda: self._checked(metric, values))
+                if values is None:
+                    continue
+                for row in per_instant:
+                    row.update(values)
+                if table is not None and len(table):
+                    tables[metric.name] = table
+        return Scores(per_instant, tables)
+
+
+def _digest(volumes: np.ndarray) -> str:
+    return hashlib.blake2b(np.ascontiguousarray(volumes).view(np.uint8), digest_size=16).hexdigest()
+
+
+class Monitor:
+    """The callback a method reports its iterates to: ``monitor(iteration, volumes)``.
+
+    ``volumes`` is an array (instants, nz, ny, nx) on the eval grid, or a
+    function returning one (so the time to produce it for scoring is not
+    charged to the method). The time spent here is subtracted from the
+    method's wall and CPU time; each iterate becomes one history row per
+    instant with ``wall_s`` and ``cpu_s`` of the method so far.
+    """
+
+    def __init__(self, evaluator: Evaluator) -> None:
+        self.evaluator = evaluator
+        self.rows: list[dict[str, float]] = []
+        self.scoring_wall_s = 0.0
+        self.scoring_cpu_s = 0.0
+        self._start = (time.perf_counter(), time.process_time())
+        self._last: tuple[str, Scores] | None = None
+
+    def elapsed(self) -> tuple[float, float]:
+        """Wall and CPU seconds of the method since the start, scoring excluded."""
+        wall, cpu = self._start
+        return (time.perf_counter() - wall - self.scoring_wall_s, time.process_time() - cpu - self.scoring_cpu_s)
+
+    def __call__(self, iteration: int, volumes: Volumes) -> None:
+        wall_s, cpu_s = self.elapsed()
+        tic = (time.perf_counter(), time.process_time())
+        try:
+            stack = volumes() if callable(volumes) else volumes
+            stack = check_volumes(stack, self.evaluator.problem, what=f"the iterate of iteration {iteration}")
+            self._record(int(iteration), wall_s, cpu_s, stack)
+        finally:
+            self.scoring_wall_s += time.perf_counter() - tic[0]
+            self.scoring_cpu_s += time.process_time() - tic[1]
+
+    def _record(self, iteration: int, wall_s: float, cpu_s: float, stack: np.ndarray) -> Scores:
+        scores = self.evaluator.score(stack)
+        for instant, values in enumerate(scores.per_instant):
+            self.rows.append({"iteration": iteration, "instant": instant, "wall_s": wall_s, "cpu_s": cpu_s,
+                              **values})
+        self._last = (_digest(stack), scores)
+        return scores
+
+    def final(self, iteration: int, volumes: np.ndarray) -> Scores:
+        """Scores of the returned volumes: those of the last iterate when it is the same stack, else new ones
+        (then also appended to the history at ``iteration``)."""
+        if self._last is not None and self._last[0] == _digest(volumes):
+            return self._last[1]
+        wall_s, cpu_s = self.elapsed()
+        return self._record(int(iteration), wall_s, cpu_s, volumes)
+
+    def history(self, diagnostics: pd.DataFrame | None) -> pd.DataFrame:
+        """The scored iterates joined with the method's own diagnostics (loss, residual) by iteration and instant."""
+        scored = pd.DataFrame(self.rows)
+        if diagnostics is None or not len(diagnostics):
+            return scored
+        diagnostics = diagnostics.rename(columns={"wall_s": "method_wall_s"})
+        if not len(scored):
+            return diagnostics.rename(columns={"method_wall_s": "wall_s"})
+        keys = ["iteration", "instant"]
+        diagnostics = diagnostics.drop(columns=[c for c in scored if c in diagnostics and c not in keys])
+        merged = scored.merge(diagnostics, on=keys, how="outer").sort_values(keys, kind="stable")
+        merged["wall_s"] = merged["wall_s"].fillna(merged.pop("method_wall_s")) if "method_wall_s" in merged else merged["wall_s"]
+        return merged.reset_index(drop=True)

@@ -1,0 +1,1 @@
+"""Synthetic data with exact truth: flows, beamlets, tags, rendering, the imaging chain, camera and presets."""
