@@ -1,0 +1,183 @@
+"""Frame of the held-out-stopped classical methods (TV, CGLS, OSEM, SIRT) whose solvers come from PyLops/PyProximal.
+
+Like :class:`bench.recon.classical.ClassicalMethod`, every instant is
+reconstructed on the projector's grid, the instants in lockstep, and the
+iterates are resampled to the eval grid for the engine's monitor. Unlike it,
+the iteration count (and any weight, e.g. TV's λ) is chosen from the images
+alone by the held-out-pixel rule of :mod:`bench.recon.holdout`: the solver
+fits the kept pixels, the frame scores its prediction of the held-out ones
+after each iteration, stops an instant once ``patience`` iterations brought
+no improvement and returns its best iterate.
+
+A method supplies :meth:`HeldOutMethod.solver`, an object with ``step()``,
+``volume`` (the current iterate, (nz, ny, nx) float32) and ``projection()``
+(A·volume on all pixels, from the solver's own work where it can), and may
+list weights to try in :meth:`HeldOutMethod.candidates`; each candidate is
+run in turn (iterations counted across candidates, so the history and
+``time_budget_s`` cover the whole search), and the candidate whose best
+iterate has the lowest held-out error, averaged over the instants, wins.
+
+History columns: ``instant``, ``iteration`` (over all candidates; 0 = the
+start of the first), ``wall_s``, ``residual`` (‖b − A·x‖/‖b‖ over all
+pixels), ``heldout_error`` (:func:`bench.recon.holdout.heldout_error`),
+``weight`` (the candidate, NaN when the method has none). The last iterate
+handed to the monitor is the returned one: the best of the chosen candidate.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import pandas as pd
+
+from bench.core.errors import DatasetError, ParameterError
+from bench.core.plugins import MonitorCallback
+from bench.core.problem import Problem, Reconstruction
+from bench.recon.classical import ClassicalMethod, ClassicalParams, resample
+from bench.recon.holdout import EarlyStopping, heldout_error, holdout_mask
+from bench.recon.projector import ShiftAddProjector
+
+
+@dataclass(frozen=True)
+class HeldOutParams(ClassicalParams):
+    """Classical settings plus the held-out rule; ``iterations`` is the most a candidate may run."""
+
+    holdout_fraction: float = 0.07
+    """Fraction of every view's pixels held out to choose the iterate (0: fit all pixels, run all iterations)."""
+    holdout_seed: int = 0
+    """Seed of the held-out pixels."""
+    patience: int = 5
+    """Iterations without a lower held-out error before an instant stops."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (math.isfinite(self.holdout_fraction) and 0 <= self.holdout_fraction < 0.5):
+            raise ParameterError(f"holdout_fraction must lie in [0, 0.5), not {self.holdout_fraction}")
+        if self.patience < 1:
+            raise ParameterError(f"patience must be ≥ 1 iterations, not {self.patience}")
+
+
+class Solver(Protocol):
+    volume: np.ndarray
+
+    def step(self) -> None: ...
+
+    def projection(self) -> np.ndarray: ...
+
+
+class _Track:
+    """One instant's run of one candidate: its solver, held-out mask, stopping rule and best iterate."""
+
+    def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None, patience: int) -> None:
+        self.solver, self.images, self.mask = solver, images, mask
+        self.stopping = EarlyStopping(patience)
+        self.best: np.ndarray | None = None
+        self.norm = math.sqrt(np.square(images, dtype=np.float64).sum())
+
+    def score(self, iteration: int) -> dict[str, float]:
+        projection = self.solver.projection()
+        error = heldout_error(projection, self.images, self.mask) if self.mask is not None else math.nan
+        if self.mask is None or self.stopping.update(iteration, error):
+            self.best = self.solver.volume.copy()
+        if self.mask is None:
+            self.stopping.best_iteration = iteration
+        diff = math.sqrt(np.square(self.images - projection, dtype=np.float64).sum())
+        return {"residual": diff / self.norm if self.norm > 0 else diff, "heldout_error": error}
+
+    @property
+    def done(self) -> bool:
+        return self.mask is not None and self.stopping.should_stop
+
+
+class HeldOutMethod(ClassicalMethod):
+    """A classical method run by a library solver and stopped by held-out pixels (module docstring)."""
+
+    Params = HeldOutParams
+
+    def candidates(self) -> list[float | None]:
+        """Weights to choose from by held-out error (None: the method has none)."""
+        return [None]
+
+    def solver(self, projector: ShiftAddProjector, images: np.ndarray, weights: np.ndarray | None,
+               candidate: float | None) -> Solver:
+        """A started solver fitting ``images`` (n_views, h, w) with pixel ``weights`` (0: held out; None: all 1)."""
+        raise NotImplementedError
+
+    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
+                    monitor: MonitorCallback | None = None) -> Reconstruction:
+        p = self.params
+        projector = self.projector(problem)
+        if problem.images.shape[1:] != projector.image_shape:
+            raise DatasetError(f"images are {problem.images.shape[1:]} (views, h, w) but the geometry gives "
+                               f"{projector.image_shape}: bin the EIs as geometry.binning says")
+        images = [np.ascontiguousarray(b, dtype=np.float32) for b in problem.images]
+        masks = [holdout_mask(b, p.holdout_fraction, p.holdout_seed + i) if p.holdout_fraction > 0 else None
+                 for i, b in enumerate(images)]
+        candidates = self.candidates()
+        rows: list[dict[str, Any]] = []
+        total = p.iterations * len(candidates)
+
+        def on_eval_grid(volumes: list[np.ndarray]) -> np.ndarray:
+            return np.stack([resample(v, projector.grid, problem.eval_grid) for v in volumes])
+
+        wall_s, iteration, out_of_time = 0.0, 0, False
+        results: list[tuple[float, list[np.ndarray], float | None, list[int | None]]] = []
+        for candidate in candidates:
+            tic = time.perf_counter()
+            tracks = [_Track(self.solver(projector, b, None if m is None else (~m).astype(np.float32), candidate),
+                             b, m, p.patience) for b, m in zip(images, masks)]
+            local = 0
+            while True:
+                scores = [t.score(local) for t in tracks]
+                wall_s += time.perf_counter() - tic
+                weight = math.nan if candidate is None else candidate
+                rows += [{"instant": i, "iteration": iteration, "wall_s": wall_s, **s, "weight": weight}
+                         for i, s in enumerate(scores)]
+                out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s
+                finished = local == p.iterations or all(t.done for t in tracks) or out_of_time
+                if monitor is not None and iteration % p.eval_every == 0 and not finished:
+                    current = [t.solver.volume for t in tracks]
+                    monitor(iteration, lambda current=current: on_eval_grid(current))
+                if progress is not None:
+                    progress(min(iteration, total), total)
+                if finished:
+                    break
+                tic = time.perf_counter()
+                for t in tracks:
+                    if not t.done:
+                        t.solver.step()
+                local += 1
+                iteration += 1
+            errors = [t.stopping.best_error for t in tracks]
+            results.append((float(np.mean(errors)) if masks[0] is not None else 0.0, [t.best for t in tracks],
+                            candidate, [t.stopping.best_iteration for t in tracks]))
+            iteration += 1
+            if out_of_time:
+                break
+        error, volumes, chosen, best_iterations = min(results, key=lambda r: r[0])
+        output = on_eval_grid(volumes)
+        if monitor is not None:
+            monitor(iteration - 1, output)
+        if progress is not None:
+            progress(total, total)
+        return Reconstruction(
+            volumes=output,
+            history=pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual", "heldout_error",
+                                                "weight"]),
+            iterations=iteration - 1,
+            device="cpu",
+            info={
+                "recon_shape": list(projector.shape),
+                "recon_spacing_um": list(projector.grid.spacing_um),
+                "psf_sigma_px": projector.psf_sigma_px,
+                "stopped_by_time_budget": out_of_time,
+                "weight": chosen,
+                "best_iteration": best_iterations,
+                "heldout_error": error,
+                "weights_tried": [c for _, _, c, _ in results],
+            },
+        )

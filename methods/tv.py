@@ -1,0 +1,109 @@
+"""TV: non-negative 3-D total-variation reconstruction by Chambolle–Pock, weight and stop by held-out pixels.
+
+    min_x ½‖R^½(A_W·x − W·b)‖² + λ·TV(x)   subject to x ≥ 0
+
+with TV(x) = Σ |∇x|₂ (isotropic, forward differences, one voxel as unit)
+and R = 1/(A_W·1), SIRT's weighting of the fit (:func:`bench.recon.operator.sirt_scaled`).
+PyProximal's ``PrimalDual`` (Chambolle & Pock 2011) runs on z = C^-½·x
+(SIRT's column scaling as a diagonal preconditioner), K = [R^½A_W·C^½;
+γ·∇·C^½] with γ making both blocks of norm ≤ 1, so τ = μ = 0.99/√2.
+
+λ is ``weight`` × the data's own scale s = mean |Aᵀ·R·W·b| over the seen voxels
+(gradient units, so the weights are dimensionless); the weight is picked
+from ``weights`` by the held-out error, the iteration count too
+(:mod:`bench.recon.holdout`). Per iteration one forward and one
+back-projection; the held-out prediction follows from the solver's
+projection of its extrapolated iterate x̄ = x + θ(x − x_old):
+A·x_k = (A·x̄_k + θ·A·x_{k−1})/(1 + θ).
+
+References
+----------
+A. Chambolle and T. Pock, "A first-order primal-dual algorithm for convex
+problems with applications to imaging", J. Math. Imaging Vis. 40 (2011);
+E. Y. Sidky and X. Pan, Phys. Med. Biol. 53 (2008) (TV in limited-angle CT).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pylops
+import pyproximal
+from pyproximal.optimization.cls_primaldual import PrimalDual
+
+from bench.core.errors import ParameterError
+from bench.recon.operator import FIMicOperator, sirt_scaled
+from bench.recon.projector import ShiftAddProjector
+from bench.recon.regularised import HeldOutMethod, HeldOutParams
+
+THETA = 1.0
+
+
+@dataclass(frozen=True)
+class TVParams(HeldOutParams):
+    """TV settings; ``iterations`` is the most per weight tried, ``relaxation`` is unused."""
+
+    iterations: int = 100
+    """Most Chambolle–Pock iterations per instant and weight."""
+    weights: str = "0.01,0.03,0.1,0.3"
+    """TV weights to choose from by held-out error, dimensionless (× the data's scale s), comma-separated."""
+    eval_every: int = 5
+    """Hand the volumes to the engine for scoring every this many iterations."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        try:
+            values = [float(w) for w in str(self.weights).split(",")]
+        except ValueError:
+            values = []
+        if not values or not all(math.isfinite(w) and w > 0 for w in values):
+            raise ParameterError(f"weights must be comma-separated numbers > 0, not {self.weights!r}")
+
+
+class _TV:
+    def __init__(self, projector: ShiftAddProjector, images: np.ndarray, weights: np.ndarray | None,
+                 weight: float) -> None:
+        self.op = FIMicOperator(projector, weights)
+        scaled, self.col, row = sirt_scaled(self.op)
+        data = (row * (images if weights is None else images * weights)).ravel()
+        back = self.op.rmatvec(row.ravel() * data)
+        seen = self.col.ravel() > 0
+        lam = weight * float(np.abs(back[seen]).mean()) if seen.any() else 0.0
+        gamma = 1.0 / (math.sqrt(12.0) * max(float(self.col.max()), 1e-30))
+        gradient = pylops.Gradient(projector.shape, edge=False, kind="forward", dtype="float32")
+        tv_block = gamma * gradient @ pylops.Diagonal(self.col.ravel())
+        n_pix, n_vox = data.size, self.col.size
+        self.solver = PrimalDual()
+        step = 0.99 / math.sqrt(2.0)
+        self.x, self.xhat, self.y = self.solver.setup(
+            pyproximal.Box(lower=0), pyproximal.VStack([pyproximal.L2(b=data), pyproximal.L21(ndim=3, sigma=lam / gamma)],
+                                                       nn=[n_pix, 3 * n_vox]),
+            pylops.VStack([scaled, tv_block]), x0=np.zeros(n_vox, dtype=np.float32), tau=step, mu=step,
+            theta=THETA, gfirst=False)
+        self._projection = np.zeros(projector.image_shape, dtype=np.float32)
+
+    @property
+    def volume(self) -> np.ndarray:
+        return (self.col.ravel() * self.x).reshape(self.op.dims).astype(np.float32, copy=False)
+
+    def step(self) -> None:
+        self.x, self.xhat, self.y = self.solver.step(self.x, self.xhat, self.y)
+        self._projection = (self.op.last_projection + THETA * self._projection) / (1 + THETA)
+
+    def projection(self) -> np.ndarray:
+        return self._projection
+
+
+class TV(HeldOutMethod):
+    name = "tv"
+    description = "Non-negative 3-D TV (PyProximal Chambolle–Pock), weight and iterations by held-out pixels"
+    Params = TVParams
+    profiles = {"quick": {"iterations": 60}, "paper": {}}
+
+    def candidates(self) -> list[float | None]:
+        return [float(w) for w in str(self.params.weights).split(",")]
+
+    def solver(self, projector, images, weights, candidate):
+        return _TV(projector, images, weights, candidate)
