@@ -165,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imaging", default=COMMAND_LINE_PRESET, help=IMAGING_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--workers", type=int, default=1, help="parallel jobs in a local process pool (default 1)")
+    p.add_argument("--wide", action="store_true",
+                   help="print every result column in the leaderboard with its full heading (default: the "
+                        "headline columns with short labels, within 100 columns)")
     p.add_argument("--report", action="store_true",
                    help="write the HTML report of the run at the end, to OUT/reports/<run-id>/index.html")
     p.set_defaults(func=_run)

@@ -33,9 +33,10 @@ class BeamletMask(NormalisedMetric):
     name = "beamlet_mask"
     description = "SSIM and NRMSE inside the beamlet mask (truth > 10 % max, dilated FWHM/2); ghost fraction outside"
     outputs = (
-        Column("mask_ssim", "SSIM in beamlets", "", "higher", headline=True, nan_ok=True),
-        Column("mask_nrmse", "NRMSE in beamlets", "", "lower", headline=True, nan_ok=True),
-        Column("ghost_fraction", "ghost fraction", "", "lower", headline=True, nan_ok=True, digits=".3f"),
+        Column("mask_ssim", "SSIM in beamlets", "", "higher", headline=True, nan_ok=True, short="mask SSIM"),
+        Column("mask_nrmse", "NRMSE in beamlets", "", "lower", headline=True, nan_ok=True, short="mask NRMSE"),
+        Column("ghost_fraction", "ghost fraction", "", "lower", headline=True, nan_ok=True, digits=".3f",
+               short="ghosts"),
     )
 
     def compute(self, volume: np.ndarray, scoring, instant: int) -> dict[str, float]:

@@ -22,7 +22,7 @@ from bench.core.plugins import Metric
 def _columns(prefix: str, label: str, headline: bool) -> tuple[Column, ...]:
     return (
         Column(f"{prefix}displacement3d_rms_um", f"3-component feature displacement error{label}", "µm", "lower",
-               "pair", headline=headline, nan_ok=True, digits=".3g"),
+               "pair", headline=headline, nan_ok=True, digits=".3g", short="disp. 3D" if headline else ""),
         Column(f"{prefix}displacement3d_w_rms_um", f"depth (w) displacement error{label}", "µm", "lower", "pair",
                nan_ok=True, digits=".3g"),
         Column(f"{prefix}displacement3d_rejected_frac", f"rejected features{label}", "", "lower", "pair",

@@ -57,7 +57,7 @@ class Elongation(NormalisedMetric):
     description = "axial half-maximum length of finite beamlets against the truth's (µm); peak variation along them"
     outputs = (
         Column("axial_length_error_um", "axial length error", "µm", "lower", headline=True, nan_ok=True,
-               digits=".0f"),
+               digits=".0f", short="axial err."),
         Column("elongation_um", "axial elongation (signed)", "µm", "none", nan_ok=True, digits=".0f"),
         Column("axial_length_um", "axial half-max length", "µm", "none", nan_ok=True, digits=".0f"),
         Column("axial_length_truth_um", "axial half-max length of the truth", "µm", "none", nan_ok=True,

@@ -21,13 +21,13 @@ from bench.scoring.velocity import CorrelationSettings, beamlet_displacements, v
 def _columns(prefix: str, label: str, headline: bool) -> tuple[Column, ...]:
     return (
         Column(f"{prefix}velocity_rms_pct", f"velocity RMS error{label}", "% u_max", "lower", "pair",
-               headline=headline, nan_ok=True, digits=".3g"),
+               headline=headline, nan_ok=True, digits=".3g", short="vel. RMS" if headline else ""),
         Column(f"{prefix}velocity_bias_pct", f"velocity bias{label}", "% u_max", "none", "pair", nan_ok=True,
                digits=".3g"),
         Column(f"{prefix}velocity_v_rms_pct", f"cross-stream velocity RMS error{label}", "% u_max", "lower", "pair",
                nan_ok=True, digits=".3g"),
         Column(f"{prefix}velocity_rejected_frac", f"rejected slices{label}", "", "lower", "pair",
-               headline=headline, digits=".3f"),
+               headline=headline, digits=".3f", short="rejected" if headline else ""),
         Column(f"{prefix}velocity_scored_slices", f"slices with a beamlet{label}", "", "none", "pair", digits=".0f"),
     )
 

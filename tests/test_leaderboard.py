@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import os
 
 import pandas as pd
 
 from bench.core.columns import Column
 from bench.report.leaderboard import build, leaderboard_text
+from test_runner import command_line, plugins  # noqa: F401  (fixtures: the run command with test plug-ins)
 
 COLUMNS = (
     Column("mask_nrmse", "NRMSE in beamlets", "", "lower", headline=True),
@@ -47,7 +49,65 @@ def test_text_marks_best_floor_and_failures():
                             "velocity_rms_pct": math.nan, "ssim": math.nan, "metric_warnings": ""}])
     text = leaderboard_text(pd.concat([TABLE, failed], ignore_index=True), COLUMNS)
     lines = text.splitlines()
-    assert "NRMSE in beamlets" in lines[0] and "velocity error [% u_max]" in lines[0] and "SSIM" not in lines[0]
-    assert "0.05*" in next(line for line in lines if line.startswith("d ") and "rld" in line)
+    assert "NRMSE in beamlets" in lines[0] and "velocity error" in lines[0] and "SSIM" not in lines[0]
+    assert "[% u_max]" in lines[1] and lines[2] == "d"  # units in a second header row; one block per dataset
+    assert "0.05*" in next(line for line in lines if line.startswith("  rld"))
     assert "0.09!" in next(line for line in lines if "sart" in line)
-    assert "zsmear (baseline)" in text and "failed: broken on d: RuntimeError: diverged" in text
+    assert "  zsmear°" in text and "failed: broken on d: RuntimeError: diverged" in text
+    wide = leaderboard_text(TABLE, COLUMNS, wide=True).splitlines()
+    assert "velocity error [% u_max]" in wide[0] and "SSIM" in wide[0]  # every column, full headings
+
+
+# ------------------------------------------------------------------ a terminal that reads at 100 columns
+def test_columns_without_a_value_are_dropped_and_infinite_times_are_not_best():
+    time_to = Column("time_to_x_wall", "wall time to x", "s", "lower", "job", headline=True, nan_ok=True,
+                     short="to x")
+    empty = Column("axial_length_error_um", "axial length error", "µm", "lower", headline=True, nan_ok=True)
+    table = TABLE.assign(time_to_x_wall=math.inf, axial_length_error_um=math.nan)
+    text = leaderboard_text(table, (*COLUMNS, time_to, empty))
+    assert "axial" not in text  # empty for every job: left out
+    assert "inf" in text and "inf*" not in text  # no method reached the target: none is best
+    assert build(table, (*COLUMNS, time_to)).best("d", time_to) is None
+
+
+def test_the_leaderboard_of_a_quick_run_fits_in_100_columns(command_line, capsys):
+    """The repository's metrics and the engine's columns, as a run prints them (``make demo``'s layout)."""
+    assert command_line("--methods", "exact,noisy,broken", "--datasets", "tiny_a,tiny_b") == 1
+    out = capsys.readouterr().out
+    board = out[out.index("  method"):out.index("results:")]
+    assert "mask SSIM" in board and "wall" in board and "exact" in board and "failed: broken" in board
+    longest = max(len(line) for line in board.splitlines())
+    print(board)
+    assert longest <= 100, f"longest leaderboard line {longest} characters:\n{board}"
+
+
+def test_wide_columns_fold_into_blocks_that_fit():
+    many = tuple(Column(f"c{i}", f"column {i}", "µm", "lower", headline=True, short=f"col {i}") for i in range(12))
+    table = pd.DataFrame([{"dataset": "d", "method": m, "job_key": m, "instant": 0, "status": "ok", "error": "",
+                           "baseline": False, "metric_warnings": "", **{c.name: 1234.5678 for c in many}}
+                          for m in ("backprojection", "rld")])
+    lines = leaderboard_text(table, many).splitlines()
+    assert max(map(len, lines)) <= 100 and sum(line.startswith("  method") for line in lines) == 2
+    assert all(f"col {i}" in "\n".join(lines) for i in range(12))
+
+
+def test_progress_goes_to_lines_without_escapes_when_stderr_is_not_a_terminal(command_line, capfd, tmp_path):
+    from bench import cli
+
+    assert cli.main(["run", "--out", str(tmp_path / "results"), "--data", str(tmp_path / "data"),
+                     "--datasets", "tiny_a,tiny_b", "--methods", "exact"]) == 0  # not --quiet
+    err = capfd.readouterr().err
+    assert "\r" not in err and "\x1b[" not in err
+    assert err.splitlines() == ["jobs: 1/2 job", "jobs: 2/2 job"]  # one line per job
+
+
+def test_progress_bars_redraw_only_on_a_terminal(monkeypatch):
+    from bench.core import progress
+
+    monkeypatch.setattr(progress, "on_terminal", lambda: False)
+    assert progress.progress_bar(total=3).disable and progress.progress_bar(total=3, enabled=False).disable
+    assert isinstance(progress.progress_bar(total=3, per_line=True), progress.LineProgress)
+    monkeypatch.setattr(progress, "on_terminal", lambda: True)
+    bar = progress.progress_bar(total=3, per_line=True, file=open(os.devnull, "w"))
+    assert not bar.disable
+    bar.close()

@@ -23,9 +23,10 @@ def test_first_iterate_whose_worst_instant_meets_the_target():
     assert times["time_to_mask_nrmse_006_wall"] == 3.0
 
 
-def test_never_reached_or_unscored_is_infinite():
+def test_never_reached_is_infinite_and_unscored_is_empty():
     history = pd.DataFrame({"iteration": [1], "instant": [0], "wall_s": [1.0], "cpu_s": [1.0],
-                            "velocity_rms_pct": [30.0]})
+                            "velocity_rms_pct": [30.0], "mask_nrmse": [math.nan]})
     times = time_to_quality(history)
-    assert math.isinf(times["time_to_velocity_5pct_wall"]) and math.isinf(times["time_to_mask_nrmse_006_cpu"])
-    assert all(math.isinf(v) for v in time_to_quality(pd.DataFrame()).values())
+    assert math.isinf(times["time_to_velocity_5pct_wall"])  # scored, never reached
+    assert math.isnan(times["time_to_mask_nrmse_006_cpu"])  # never scored: no truth to reach
+    assert all(math.isnan(v) for v in time_to_quality(pd.DataFrame()).values())

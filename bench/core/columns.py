@@ -19,6 +19,7 @@ from bench.core.errors import ParameterError
 
 SCOPES = ("instant", "pair", "job")
 BETTER = ("higher", "lower", "none")
+SHORT_LABEL = 10  # characters
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.+-]*$")
 
 
@@ -31,7 +32,9 @@ class Column:
     pair of instants, e.g. velocity) or ``"job"`` (time, memory).
     ``headline`` columns appear in the leaderboard; ``nan_ok`` columns may be
     NaN where the quantity is undefined (a beamlet end outside the volume),
-    any other NaN is a metric error. ``digits`` is a format spec for display.
+    any other NaN is a metric error. ``digits`` is a format spec for display;
+    ``short`` a label of at most :data:`SHORT_LABEL` characters for the terminal
+    leaderboard (default: the label).
     """
 
     name: str
@@ -42,6 +45,7 @@ class Column:
     headline: bool = False
     nan_ok: bool = False
     digits: str = ".4g"
+    short: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME.match(self.name):
@@ -52,6 +56,9 @@ class Column:
             raise ParameterError(f"column {self.name!r}: better must be one of {', '.join(BETTER)}, not {self.better!r}")
         if self.scope not in SCOPES:
             raise ParameterError(f"column {self.name!r}: scope must be one of {', '.join(SCOPES)}, not {self.scope!r}")
+        if not isinstance(self.short, str) or len(self.short) > SHORT_LABEL:
+            raise ParameterError(f"column {self.name!r}: short label {self.short!r} is longer than {SHORT_LABEL} "
+                                 "characters")
         try:
             format(1.5, self.digits)
         except (ValueError, TypeError):
@@ -61,6 +68,11 @@ class Column:
     def heading(self) -> str:
         """``label [unit]`` for tables and axes."""
         return f"{self.label} [{self.unit}]" if self.unit else self.label
+
+    @property
+    def short_label(self) -> str:
+        """The short label, else the label."""
+        return self.short or self.label
 
     def text(self, value: Any) -> str:
         """``value`` formatted for display; ``–`` for missing or NaN."""
@@ -109,9 +121,9 @@ def from_dicts(rows: Iterable[Mapping[str, Any]]) -> tuple[Column, ...]:
 
 # The engine's own job-level columns (ResourceMeter), declared like a metric's.
 ENGINE_COLUMNS = (
-    Column("wall_s", "wall time", "s", "lower", "job", headline=True, digits=".3g"),
+    Column("wall_s", "wall time", "s", "lower", "job", headline=True, digits=".3g", short="wall"),
     Column("cpu_s", "CPU time", "s", "lower", "job", digits=".3g"),
-    Column("peak_mem_mb", "peak memory", "MB", "lower", "job", headline=True, digits=".0f"),
+    Column("peak_mem_mb", "peak memory", "MB", "lower", "job", headline=True, digits=".0f", short="memory"),
     Column("peak_gpu_mem_mb", "peak GPU memory", "MB", "lower", "job", nan_ok=True, digits=".0f"),
     Column("scoring_s", "engine scoring time (not charged)", "s", "none", "job", digits=".3g"),
     Column("iterations", "iterations", "", "none", "job", digits=".0f"),

@@ -204,6 +204,11 @@ class FIMicGeometry:
     def view_numbers(self) -> tuple[int, ...]:
         return tuple(v.number for v in self.used_views)
 
+    @property
+    def central_view(self) -> int:
+        """The number of the used view closest to the optical axis (smallest tilt; view 10 of all 19)."""
+        return min(self.used_views, key=lambda v: (v.tilt_deg, v.number)).number
+
     def view(self, number: int) -> View:
         for v in self.views:
             if v.number == number:

@@ -30,6 +30,8 @@ ROOT = Path(__file__).resolve().parents[2]
 INSTALLED_PLUGINS = Path(__file__).resolve().parents[1] / "builtin"
 # Extra plug-in folders, os.pathsep-separated; each may hold methods/, datasets/, metrics/.
 EXTRA_PATH_VAR = "FIMIC_BENCH_PLUGIN_PATH"
+PROBLEM = "problem"
+"""The pseudo plug-in of the runner's own settings (``--set problem.binning=2``): a name no dataset may take."""
 
 
 @dataclass
@@ -135,6 +137,10 @@ def default_registry() -> Registry:
     global _cached
     if _cached is None:
         _cached = discover()
+        for folder in plugin_folders()[1:]:
+            if not folder.is_dir():
+                print(f"warning: ${EXTRA_PATH_VAR} names {folder}, which is not a folder: no plug-ins are loaded "
+                      f"from it", file=sys.stderr)
         for problem in _cached.problems:
             print(f"warning: plug-in skipped: {problem}", file=sys.stderr)
     return _cached

@@ -44,9 +44,9 @@ import pandas as pd
 import torch
 from skimage.metrics import structural_similarity
 from torch import nn
-from tqdm.auto import tqdm
 
 from bench.core.errors import BenchError, DatasetError, ParameterError
+from bench.core.progress import progress_bar
 from bench.neural.field import NeuralField
 from bench.neural.rays import RayTable
 from bench.neural.render import render
@@ -378,7 +378,7 @@ def train_field(
 
     calls = 0
     stopped = "completed"
-    bar = tqdm(total=params.iterations, initial=state.iteration, desc=method, disable=not show_progress, leave=False)
+    bar = progress_bar(total=params.iterations, initial=state.iteration, desc=method, enabled=show_progress, leave=False)
     try:
         while state.iteration < params.iterations:
             if stop_after is not None and calls >= stop_after:

@@ -36,16 +36,17 @@ class BackProjectionParams:
         except Exception as exc:
             raise ParameterError(f"views {self.views!r}: {exc}") from None
 
-    def indices(self, problem: Problem) -> list[int]:
-        """Positions in ``problem.images`` of the selected views."""
+    def indices(self, problem: Problem, method: str) -> list[int]:
+        """Positions in ``problem.images`` of the selected views (a ParameterError naming ``method`` if absent)."""
         numbers = problem.geometry.view_numbers
         chosen = parse_views(self.views)
         if chosen is None:
             return list(range(len(numbers)))
         missing = [n for n in chosen if n not in numbers]
         if missing:
-            raise ParameterError(f"views {missing} are not in this problem (it has {list(numbers)}); "
-                                 f"choose views from those, e.g. --set <method>.views=10")
+            raise ParameterError(f"{method}.views: views {missing} are not in this problem (it has "
+                                 f"{list(numbers)}); choose views from those, e.g. --set "
+                                 f"{method}.views={problem.geometry.central_view}")
         return [numbers.index(n) for n in chosen]
 
 
@@ -87,7 +88,7 @@ class BackProjectionBase(Method):
     def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
                     monitor: MonitorCallback | None = None) -> Reconstruction:
         tic = time.perf_counter()
-        volumes = back_projection(problem, self.params.indices(problem))
+        volumes = back_projection(problem, self.params.indices(problem, self.name))
         return _result(problem, volumes, tic, monitor, progress)
 
 

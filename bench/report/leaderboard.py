@@ -13,13 +13,18 @@ baseline of its dataset on a headline column is flagged for that column.
 from __future__ import annotations
 
 import json
-
 import math
+import textwrap
 from dataclasses import dataclass
 
+import numpy as np
 import pandas as pd
 
 from bench.core.columns import Column
+
+
+TERMINAL_COLUMNS = 100  # characters: the width the terminal leaderboard reads at
+BASELINE_MARK = "°"
 
 
 @dataclass(frozen=True)
@@ -30,8 +35,10 @@ class Leaderboard:
     columns: tuple[Column, ...]
 
     def best(self, dataset: str, column: Column) -> str | None:
-        """The method with the best value of ``column`` on ``dataset`` (None when no direction or no value)."""
-        rows = self.frame[(self.frame["dataset"] == dataset) & self.frame[column.name].notna()
+        """The method with the best finite value of ``column`` on ``dataset`` (None when no direction or no
+        finite value: a target no method reached has no best)."""
+        values = pd.to_numeric(self.frame[column.name], errors="coerce")
+        rows = self.frame[(self.frame["dataset"] == dataset) & np.isfinite(values)
                           & ~self.frame["baseline"].astype(bool)]
         if column.better == "none" or not len(rows):
             return None
@@ -70,9 +77,9 @@ def _worst(values: pd.Series, column: Column) -> float:
     return float(values.max() if column.better == "lower" else values.mean())
 
 
-def build(table: pd.DataFrame, declared: tuple[Column, ...]) -> Leaderboard:
-    """The leaderboard of the successful jobs of ``table``."""
-    columns = tuple(c for c in declared if c.headline and c.name in table)
+def build(table: pd.DataFrame, declared: tuple[Column, ...], *, every: bool = False) -> Leaderboard:
+    """The leaderboard of the successful jobs of ``table``: its headline columns (``every``: all declared)."""
+    columns = tuple(c for c in declared if (c.headline or every) and c.name in table)
     names = [c.name for c in columns]
     if not len(table) or "status" not in table:
         return Leaderboard(pd.DataFrame(columns=["dataset", "method", "baseline", *names]), columns)
@@ -105,35 +112,70 @@ def imaging_conditions(table: pd.DataFrame) -> dict[str, str]:
     return out
 
 
-def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...]) -> str:
-    """The leaderboard as plain text (``*`` marks the best per dataset and column, ``!`` a real method at
-    or below the floor of the baselines), then one line per failed job and per metric warning."""
+def _fitting_groups(widths: list[int]) -> list[list[int]]:
+    """Column indices in groups that each print within :data:`TERMINAL_COLUMNS` (the method, column 0, in
+    every group; a column wider than that alone gets a group of its own)."""
+    groups: list[list[int]] = []
+    used = TERMINAL_COLUMNS
+    for i, width in enumerate(widths[1:], start=1):
+        if used + 2 + width > TERMINAL_COLUMNS:
+            groups.append([0])
+            used = 2 + widths[0]
+        groups[-1].append(i)
+        used += 2 + width
+    return groups or [[0]]
+
+
+def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...], *, wide: bool = False) -> str:
+    """The leaderboard as plain text, one block per dataset (``*`` marks the best real method per dataset and
+    column, ``!`` a real method at or below the floor of the baselines, ``°`` a baseline), then one line per
+    failed job and per metric warning.
+
+    By default it reads at :data:`TERMINAL_COLUMNS`: the headline columns with short labels, their units in a
+    second header row, and a legend; ``wide`` shows every declared column with its full heading. Columns
+    without a value for any job are left out in both.
+    """
     if not len(table):
         return "no results"
-    board = build(table, declared)
-    headers = ["dataset", "method", *[c.heading for c in board.columns]]
-    lines = []
-    for row in board.frame.itertuples(index=False):
-        row = row._asdict()
+    board = build(table, declared, every=wide)
+    shown = [c for c in board.columns if board.frame[c.name].notna().any()]
+    shown = [c for c in shown if c.scope != "job"] + [c for c in shown if c.scope == "job"]
+    header = [["method", *(c.heading if wide else c.short_label for c in shown)]]
+    if not wide and any(c.unit for c in shown):
+        header.append(["", *(f"[{c.unit}]" if c.unit else "" for c in shown)])
+    blocks: dict[str, list[list[str]]] = {}
+    for row in board.frame.to_dict("records"):
         flagged = {c.name for c in board.below_floor(row["dataset"], row["method"])}
-        cells = [row["dataset"], row["method"] + (" (baseline)" if row["baseline"] else "")]
-        for column in board.columns:
+        cells = [row["method"] + (BASELINE_MARK if row["baseline"] else "")]
+        for column in shown:
             mark = "*" if board.best(row["dataset"], column) == row["method"] else ""
             mark += "!" if column.name in flagged else ""
             cells.append(column.text(row[column.name]) + mark)
-        lines.append(cells)
-    widths = [max(len(str(x)) for x in col) for col in zip(headers, *lines)]
-    text = "\n".join("  ".join(str(x).ljust(w) for x, w in zip(cells, widths)) for cells in [headers, *lines])
-    text += ("\n* best real method of the dataset; ! worse than the best baseline (the floor); "
-             "per-instant columns at the worst instant")
+        blocks.setdefault(row["dataset"], []).append(cells)
+    rows = [r for dataset_rows in blocks.values() for r in dataset_rows]
+    widths = [max(len(x) for x in col) for col in zip(*header, *rows)]
     conditions = imaging_conditions(table)
-    if conditions:
-        text += "\nimaging: " + "; ".join(f"{dataset} {preset}" for dataset, preset in conditions.items())
+    lines: list[str] = []
+    for group in [list(range(len(widths)))] if wide else _fitting_groups(widths):
+        def line(cells: list[str]) -> str:
+            return ("  " + "  ".join(cells[i].ljust(widths[i]) for i in group)).rstrip()
+
+        lines += [""] if lines else []
+        lines += [line(cells) for cells in header]
+        for dataset, dataset_rows in blocks.items():
+            lines.append(f"{dataset}" + (f" ({conditions[dataset]} imaging)" if dataset in conditions else ""))
+            lines += [line(cells) for cells in dataset_rows]
+    notes = [f"* best real method of the dataset; ! worse than the best baseline (the floor); {BASELINE_MARK} "
+             "a baseline; per-instant columns at the worst instant"]
+    if not wide:
+        legend = "; ".join(f"{c.short_label} = {c.label}" for c in shown if c.short and c.short != c.label)
+        notes.append((f"{legend}; " if legend else "") + "--wide shows every column")
     failed = table[table["status"] != "ok"].drop_duplicates("job_key")
-    for row in failed.itertuples():
-        text += f"\nfailed: {row.method} on {row.dataset}: {row.error}"
+    notes += [f"failed: {row.method} on {row.dataset}: {row.error}" for row in failed.itertuples()]
     if "metric_warnings" in table:
-        for row in table.drop_duplicates("job_key").itertuples():
-            for warning in str(row.metric_warnings or "").splitlines():
-                text += f"\nwarning: {row.method} on {row.dataset}: {warning}"
-    return text
+        notes += [f"warning: {row.method} on {row.dataset}: {warning}"
+                  for row in table.drop_duplicates("job_key").itertuples()
+                  for warning in str(row.metric_warnings or "").splitlines()]
+    for text in notes:
+        lines += [text] if wide else textwrap.wrap(text, TERMINAL_COLUMNS, subsequent_indent="  ", break_on_hyphens=False)
+    return "\n".join(lines)

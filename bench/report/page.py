@@ -44,6 +44,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -51,8 +52,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
 
+from bench.core.progress import progress_bar
 from bench.report import leaderboard
 from bench.report import figures
 from bench.core.columns import Column
@@ -211,8 +212,8 @@ class Report(AgreementSection, StudySection):
         for title, section_body in extra_sections:
             body.append(kit.section("extra", self.anchor(2, "extra", title), title, section_body, 2))
         work = [(d, i, t) for d in self.datasets() for i, t in self.instants(d)]
-        with tqdm(total=len(work) + len(self.datasets()), desc="report", unit="section",
-                  disable=not self.progress, leave=False) as bar:
+        with progress_bar(total=len(work) + len(self.datasets()), desc="report", unit="section",
+                          enabled=self.progress, leave=False) as bar:
             if self.study:
                 body.append(self._study())
             for dataset in self.datasets():
@@ -646,6 +647,10 @@ def write_report(run_dir: Path, out: Path | None = None, *, progress: bool = Fal
 
 def cli_report(run: str, *, results_root: Path, out: Path | None, progress: bool = True) -> int:
     """``python -m bench report [RUN_ID|latest] [--results DIR] [--out PATH]``: write it, print path and size."""
-    path = write_report(find_run(run, results_root), out, progress=progress)
+    run_dir = find_run(run, results_root)
+    path = write_report(run_dir, out, progress=progress)
+    for line in StoredRun.open(run_dir).missing_artifacts():
+        print(f"warning: {line}: left out of the report; run the run's command again to restore it from the job "
+              f"cache", file=sys.stderr)
     print(f"report: {path} ({path.stat().st_size / 1024:.0f} KiB)")
     return 0

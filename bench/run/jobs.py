@@ -32,9 +32,9 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
 
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
 
 from bench.core.errors import BenchError
+from bench.core.progress import note, progress_bar
 from bench.scoring.evaluation import Evaluator, Monitor, check_volumes
 from bench.core.params import params_dict
 from bench.core.problem import Problem, Reconstruction
@@ -66,8 +66,8 @@ class JobResult:
 
 @contextmanager
 def _method_bar(label: str, enabled: bool) -> Iterator[Callable[[int, int], None]]:
-    """A tqdm bar driven by a method's ``progress(done, total)`` callback."""
-    bar = tqdm(desc=label, leave=False, disable=not enabled, unit="it", dynamic_ncols=True)
+    """A progress bar driven by a method's ``progress(done, total)`` callback."""
+    bar = progress_bar(desc=label, leave=False, enabled=enabled, unit="it", dynamic_ncols=True)
 
     def update(done: int, total: int) -> None:
         bar.total = total
@@ -171,7 +171,7 @@ def store_job(cache: ResultStore, plan: "Plan", job: "Job", problem: Problem, tr
     """Run one job and write it into the job cache: artifacts, then its rows (without run columns)."""
     result = run_job(job, problem, truth, metrics, progress=progress)
     for warning in result.columns["metric_warnings"].splitlines():
-        tqdm.write(f"warning: {job.method.name} on {job.dataset.name}: {warning}")
+        note(f"warning: {job.method.name} on {job.dataset.name}: {warning}")
     cache.write_artifacts(
         job.key,
         volumes=result.recon.volumes if result.recon is not None else None,
@@ -347,6 +347,13 @@ def _run_ray(specs: list[JobSpec], *, address: str | None, cpus_per_job: float, 
             ray.shutdown()
 
 
+def check_workers(workers: int) -> int:
+    """``workers`` if it is a whole number ≥ 1 of parallel jobs, else a :class:`BenchError`."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise BenchError(f"--workers must be a whole number ≥ 1 of parallel jobs, not {workers}")
+    return workers
+
+
 def execute_jobs(
     store: ResultStore,
     pending: list[Pending],
@@ -373,6 +380,7 @@ def execute_jobs(
     to :mod:`bench.store.datasets`); more workers use a process pool; ``"ray"``
     submits Ray tasks (a local instance, or the cluster at ``address``).
     """
+    check_workers(workers)
     since = time.time()
 
     def link(item: Pending, computed: bool) -> None:

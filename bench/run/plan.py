@@ -26,13 +26,13 @@ from typing import Any, Mapping
 from bench.core import registry as plugin_registry
 from bench.core.errors import BenchError, ParameterError
 from bench.core.files import file_hash
-from bench.core.geometry import FIMicGeometry
+from bench.core.geometry import FIMicGeometry, parse_views
 from bench.core.params import make_params, params_dict, parse_assignments
 from bench.simulation.presets import with_preset
 from bench.store.recording import recording_plugin, recordings
 
 
-PROBLEM = "problem"
+PROBLEM = plugin_registry.PROBLEM
 ENGINE = Path(__file__).resolve().parent.parent
 # Engine modules that only present results or drive runs without changing a job's rows (the comparison
 # between jobs, the thesis reproduction, timeit): left out of the code version, so editing them recomputes nothing.
@@ -253,6 +253,18 @@ def _route(assignments: list[str] | None, selected: Mapping[str, list[str]],
     return routed
 
 
+def _check_method_views(methods: tuple[Choice, ...], geometry: FIMicGeometry) -> None:
+    """A :class:`ParameterError` when a method's ``views`` parameter names views the run does not have."""
+    for choice in methods:
+        text = getattr(choice.params, "views", None)
+        chosen = parse_views(text) if isinstance(text, str) else None
+        missing = [n for n in chosen or () if n not in geometry.view_numbers]
+        if missing:
+            raise ParameterError(f"{choice.name}.views={text} names view(s) {missing} that this run does not have "
+                                 f"(views {list(geometry.view_numbers)}); add them to --views or set "
+                                 f"{choice.name}.views={geometry.central_view}")
+
+
 def make_plan(
     registry: plugin_registry.Registry,
     *,
@@ -298,10 +310,12 @@ def make_plan(
             out.append(Choice(cls, _resolve(cls, profile, values), overrides))
         return tuple(out)
 
+    method_choices = choices("methods", selected["methods"])
+    _check_method_views(method_choices, geometry.subset(views))
     problem_values = {**PROBLEM_PROFILES.get(profile, {}), **routed.get(PROBLEM, {})}
     problem = make_params(ProblemParams, problem_values, owner=PROBLEM)
     return Plan(
-        methods=choices("methods", selected["methods"]),
+        methods=method_choices,
         datasets=choices("datasets", selected["datasets"]),
         metrics=choices("metrics", registry.names("metrics")),
         profile=profile,

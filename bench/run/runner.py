@@ -15,14 +15,15 @@ from pathlib import Path
 from typing import Any, Callable
 
 import pandas as pd
-from tqdm.auto import tqdm
 
 from bench.core import registry as plugin_registry
+from bench.core.progress import progress_bar
 from bench.scoring.agreement import AGREEMENT_COLUMNS, AGREEMENT_FILE, TRUTH, agreement_text, write_agreement
 from bench.core.columns import Column
+from bench.core.errors import BenchError
 from bench.core.files import writable_dir
 from bench.core.geometry import parse_views
-from bench.run.jobs import Pending, execute_jobs
+from bench.run.jobs import Pending, check_workers, execute_jobs
 from bench.run.plan import Plan, make_plan
 from bench.report.leaderboard import leaderboard_text
 from bench.store.reader import StoredRun
@@ -72,8 +73,8 @@ def run(
     pending = [Pending(plan, job) for job in all_jobs if job.key not in skipped]
     computed: list[str] = []
     reused: list[str] = []
-    with tqdm(total=len(all_jobs), initial=len(skipped), desc="jobs", unit="job", disable=not progress,
-              dynamic_ncols=True) as bar:
+    with progress_bar(total=len(all_jobs), initial=len(skipped), desc="jobs", unit="job", enabled=progress,
+                      per_line=True, dynamic_ncols=True) as bar:
         def done(key: str, here: bool) -> None:
             (computed if here else reused).append(key)
             bar.update()
@@ -91,6 +92,9 @@ def run(
 
 def cli_run(args: argparse.Namespace) -> tuple[int, Path]:
     """``python -m bench run``: (0 when every job succeeded, 1 when any failed; the run folder)."""
+    workers = check_workers(args.workers)
+    if args.views is not None and not args.views.strip(", "):
+        raise BenchError("--views is empty: give views such as '9,10,11' or '1-6,9', or leave it out for all")
     registry = plugin_registry.default_registry()
     plan = make_plan(
         registry,
@@ -105,10 +109,10 @@ def cli_run(args: argparse.Namespace) -> tuple[int, Path]:
         imaging=args.imaging,
     )
     outcome = run(plan, out=args.out, data_root=args.data, progress=not args.quiet,
-                  workers=getattr(args, "workers", 1))
+                  workers=workers)
     print(f"run {plan.run_id}: {len(outcome.computed)} job(s) computed, {len(outcome.reused)} reused from "
           f"earlier runs, {len(outcome.skipped)} already stored")
-    print(leaderboard_text(outcome.table, outcome.columns))
+    print(leaderboard_text(outcome.table, outcome.columns, wide=args.wide))
     agreement, _ = StoredRun(outcome.run_dir).run_table(AGREEMENT_FILE, AGREEMENT_COLUMNS)
     if agreement is not None and len(agreement):
         with_truth = set(agreement.loc[agreement["reference"] == TRUTH, "dataset"])

@@ -20,15 +20,15 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from tqdm.auto import tqdm
 
 from bench.core import registry as plugin_registry
+from bench.core.progress import progress_bar
 from bench.run.plan import Job, Plan, digest, make_plan
 from bench.core.columns import ENGINE_COLUMNS
 from bench.core.errors import BenchError
 from bench.core.files import writable_dir
 from bench.core.geometry import FIMicGeometry, parse_views
-from bench.run.jobs import Pending, execute_jobs, metric_instances
+from bench.run.jobs import Pending, check_workers, execute_jobs, metric_instances
 from bench.store.results import ResultStore, job_cache
 from bench.run.study import Study, dataset_instants, load_study
 
@@ -48,8 +48,10 @@ class PlannedPoint:
 
 
 def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_registry.Registry,
-               calibration: Path | None = None, imaging: str | None = None) -> list[PlannedPoint]:
-    """Every point resolved and the study checked (module :mod:`bench.run.study`); raises before anything runs."""
+               calibration: Path | None = None, imaging: str | None = None,
+               data_root: Path | None = None) -> list[PlannedPoint]:
+    """Every point resolved and the study checked (module :mod:`bench.run.study`); raises before anything runs.
+    A dataset may be a recording imported under ``data_root``."""
     study.check_plugins({kind: registry.names(kind) for kind in plugin_registry.KINDS})
     geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else None
     planned = []
@@ -58,7 +60,7 @@ def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_regi
         try:
             plan = make_plan(registry, methods=point.method, datasets=point.dataset, profile=profile,
                                     assignments=list(assignments), views=point.views, device=device,
-                                    calibration=calibration, imaging=imaging)
+                                    calibration=calibration, imaging=imaging, data_root=data_root)
         except BenchError as exc:
             raise study.error(f"point {point.method} on {point.dataset} {point.labels}: {exc}") from None
         instants = dataset_instants(plan.datasets[0].params)
@@ -103,10 +105,11 @@ def _swept_order(value: Any) -> tuple[int, float, str]:
 
 def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
     """``python -m bench sweep STUDY``: (0 when every point succeeded, 1 when any failed; the run folder)."""
+    check_workers(args.workers)
     study = load_study(args.study)
     registry = plugin_registry.default_registry()
     planned = plan_sweep(study, profile=args.profile, device=args.device, registry=registry,
-                         calibration=args.calibration, imaging=args.imaging)
+                         calibration=args.calibration, imaging=args.imaging, data_root=Path(args.data))
     out = writable_dir(Path(args.out), "results folder", "choose another with --out DIR")
     run_dir = out / sweep_id(study, args.profile, planned)
     info = {"name": study.name, "title": study.title, "rows": study.rows, "columns": study.columns,
@@ -126,7 +129,8 @@ def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
             computed.append(key)
         bar.update()
 
-    with tqdm(total=len(planned), initial=skipped, desc=study.name, unit="job", disable=args.quiet) as bar:
+    with progress_bar(total=len(planned), initial=skipped, desc=study.name, unit="job", enabled=not args.quiet,
+                      per_line=True) as bar:
         execute_jobs(store, pending, cache=job_cache(out), data_root=Path(args.data), executor=args.executor,
                      workers=args.workers, address=args.address, cpus_per_job=args.cpus_per_job,
                      progress=not args.quiet, on_done=done)

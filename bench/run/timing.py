@@ -133,13 +133,15 @@ def cli_timeit(args: argparse.Namespace) -> int:
     check_counts(args.repeat, args.iterations)
     registry = default_registry()
     cls = registry.get("methods", args.method)
-    overrides = with_preset(registry.get("datasets", args.dataset), {}, args.imaging)
+    synthetic = registry.plugins["datasets"].get(args.dataset)  # None: a recording imported under --data
+    overrides = with_preset(synthetic, {}, args.imaging) if synthetic is not None else {}
     params, iterations, per = method_params(cls, args.profile, args.iterations)
     binning = PROBLEM_PROFILES[args.profile]["binning"]
     path = ensure_dataset(args.dataset, root=Path(args.data), overrides=overrides, profile=args.profile,
                           progress=not args.quiet)
     problem = load_problem(path, binning=binning)
     timing = time_method(cls, params, problem, repeat=args.repeat, iterations=iterations, per=per)
-    print(timing.text(f"{args.dataset} ({args.profile} profile, {overrides.get('preset', 'default')} imaging, "
+    imaging = overrides.get("preset", "default") if synthetic is not None else "recorded"
+    print(timing.text(f"{args.dataset} ({args.profile} profile, {imaging} imaging, "
                       f"binning {binning}, {problem.n_instants} instants, {len(problem.geometry.view_numbers)} views)"))
     return 0

@@ -22,13 +22,14 @@ from bench.core.problem import Beamlet, EvalGrid, Problem
 from bench.scoring.velocity import CorrelationSettings, beamlet_displacements
 
 MIN_REGION_VOXELS = 2  # a single voxel above half the maximum of the z-mean is noise, not a beamlet
+MIN_CONTRAST = 0.05  # (max − min) / max of the z-mean below which it holds no beamlet
 
 
 def detect_beamlets(volume: np.ndarray, grid: EvalGrid) -> list[Beamlet]:
     """Straight beamlets (axis through the volume's middle depth) found in one volume (nz, ny, nx)."""
     mean = volume.mean(axis=0)
-    if not np.isfinite(mean).all() or mean.max() <= 0:
-        return []
+    if not np.isfinite(mean).all() or mean.max() <= 0 or mean.max() - mean.min() < MIN_CONTRAST * mean.max():
+        return []  # no peak stands out of a flat z-mean (the constant baseline): no beamlet
     x, y, z = grid.axis_um("x"), grid.axis_um("y"), grid.axis_um("z")
     pitch = float(np.sqrt(grid.spacing_um[0] * grid.spacing_um[1]))
     beamlets = []

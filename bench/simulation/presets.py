@@ -47,6 +47,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                   "diffusion_um2_s": RHODAMINE_6G_DIFFUSION_UM2_S},
 }
 PRESET_FIELDS = tuple(PRESETS["ideal"])
+CAMERA_FIELDS = ("photons_peak", "reference_frames", "quantum_efficiency", "read_noise_e", "dark_offset_counts",
+                 "gain_counts_per_e", "bit_depth", "full_well_e")
+"""Parameters that only the camera model reads (docs/imaging.md): refused while the camera is off."""
 COMMAND_LINE_PRESET = "lab"
 """The imaging of ``run``, ``sweep`` and ``datasets build`` unless ``--imaging`` (or a dataset's own
 ``--set NAME.preset=``) says otherwise: a verdict is about the conditions users record under. The
@@ -76,6 +79,8 @@ def apply_preset(params: Any) -> None:
     for name, value in PRESETS[params.preset].items():
         if getattr(params, name) is None:
             object.__setattr__(params, name, value)
+    if not params.camera:
+        _check_camera_off(params)
     for name, choices in CHOICES.items():
         if getattr(params, name) not in choices:
             raise ParameterError(f"{name} must be one of {', '.join(choices)}, not {getattr(params, name)!r}")
@@ -100,6 +105,19 @@ def apply_preset(params: Any) -> None:
     if params.renderer == "montecarlo" and params.optics != "none":
         raise ParameterError("the montecarlo renderer has no optics model: set optics=none or renderer=exact")
     camera(params)
+
+
+def _check_camera_off(params: Any) -> None:
+    """A :class:`ParameterError` when camera parameters differ from the preset's (or their defaults) while the
+    camera is off: the images (noise-free, scaled to 16 bits) would not change, only the dataset's key."""
+    fields = params.__dataclass_fields__
+    preset = PRESETS[params.preset]
+    changed = [name for name in CAMERA_FIELDS
+               if getattr(params, name) != (preset[name] if name in PRESET_FIELDS else fields[name].default)]
+    if changed:
+        raise ParameterError(f"{', '.join(changed)}: camera parameter(s) with the camera off (preset "
+                             f"{params.preset}, camera={params.camera}) change nothing in the images; drop them "
+                             f"or set camera=true (or a preset with a camera: lab, low_light)")
 
 
 def check_cross_nodes(cross_nodes: int) -> None:

@@ -30,11 +30,12 @@ import numpy as np
 import pandas as pd
 from numba import njit
 from scipy.ndimage import gaussian_filter
-from tqdm import tqdm
 
+from bench.core.progress import progress_bar
 from bench.simulation.beamlets import BeamletArray, anchor_um, ends_um, normals
 from bench.simulation.camera import Camera
 from bench.core.errors import ParameterError
+from bench.core.memory import check_grid_memory
 from bench.simulation.flows import Flow, advect
 from bench.core.geometry import FIMicGeometry
 from bench.simulation.presets import apply_preset
@@ -104,6 +105,10 @@ class SynthesisParams:
             raise ParameterError(f"tolerance must lie in (0, 1), not {self.tolerance}")
         if self.grid < 4 or self.map_stride < 1:
             raise ParameterError("need grid ≥ 4 and map_stride ≥ 1")
+        times = getattr(self, "times_s", None)  # declared by the plug-ins with a flow
+        if times is not None:
+            check_instants(tuple(times))
+        check_grid_memory(self.grid, len(times) if times is not None else 1, "grid")
         apply_preset(self)
         beamlets = self.beamlet_array()
         _check_inside(beamlets, self.eval_grid().bounds_um, self.beamlet_length_um)
@@ -242,7 +247,7 @@ def render_instant(
     points = 0
     converged = False
     max_batches = params.max_points // params.batch_points
-    with tqdm(total=max_batches, desc=label, unit="batch", disable=not progress, leave=False) as bar:
+    with progress_bar(total=max_batches, desc=label, unit="batch", enabled=progress, leave=False) as bar:
         while points + params.batch_points <= params.max_points:
             moved = np.concatenate([beamlets.sample(b, params.batch_points, rng) for b in beamlets.beamlets])
             if transport is not None:
@@ -386,8 +391,9 @@ def ground_truth(
     starts, threads = range(0, nz, slab), compute_threads()
     with ThreadPoolExecutor(threads) as pool:
         done = pool.map(fill, starts) if threads > 1 else map(fill, starts)
-        for _ in tqdm(done, total=len(starts), desc="ground truth", unit="slab", disable=not progress, leave=False):
-            pass
+        with progress_bar(total=len(starts), desc="ground truth", unit="slab", enabled=progress, leave=False) as bar:
+            for _ in done:
+                bar.update()
     return out
 
 
@@ -444,6 +450,15 @@ def plot_convergence(table: pd.DataFrame, tolerance: float, path: Path, *, times
     plt.close(fig)
 
 
+def check_instants(times_s: tuple[float, ...]) -> None:
+    """A :class:`ParameterError` unless the instants (s) are finite, start at t = 0 and increase strictly."""
+    if not all(isinstance(t, (int, float)) and math.isfinite(t) for t in times_s):
+        raise ParameterError(f"instants {times_s} must be finite times in s (no nan or inf)")
+    if not times_s or times_s[0] != 0.0 or any(b <= a for a, b in zip(times_s, times_s[1:])):
+        raise ParameterError(f"instants {times_s} must start at t = 0 s and increase strictly; "
+                             f"sort them and drop repeats")
+
+
 @dataclass(frozen=True)
 class SyntheticCase:
     """One synthetic dataset: sampling and beamlets (``params``), the flow and the instants.
@@ -460,11 +475,8 @@ class SyntheticCase:
     flow_info: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        times = self.times_s
-        if not times or times[0] != 0.0 or any(b <= a for a, b in zip(times, times[1:])):
-            raise ParameterError(f"instants {times} must start at t = 0 s and increase strictly; "
-                                 f"sort them and drop repeats")
-        if self.flow is None and len(times) > 1:
+        check_instants(self.times_s)
+        if self.flow is None and len(self.times_s) > 1:
             raise ParameterError("instants after t = 0 need a flow")
 
     def transport(self, t_s: float) -> Callable[[np.ndarray], np.ndarray] | None:

@@ -320,7 +320,13 @@ def cli_list(*, root: Path) -> int:
 
 
 def _entry_summary(meta: dict[str, Any], registry: Any) -> str:
-    """Instants, points per beamlet, grid and the parameters that differ from the paper defaults."""
+    """Instants, points per beamlet, grid and the parameters that differ from the paper defaults; for an imported
+    recording its instants, eval grid and source frames."""
+    if meta.get("kind") == "recording":
+        shape = meta.get("eval_grid", {}).get("shape") or ["?"]
+        sources = [Path(s).name for s in meta.get("sources", [])]
+        return (f"recording, times {meta.get('times_s')} s, grid {shape[0]}, contrast {meta.get('contrast')}, "
+                f"imported from {', '.join(sources) or 'unknown files'}")
     params = meta.get("params", {})
     plugin = registry.plugins["datasets"].get(meta.get("dataset"))
     defaults = params_dict(plugin.Params()) if plugin is not None else {}

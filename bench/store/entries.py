@@ -18,7 +18,6 @@ import re
 import shlex
 import shutil
 import socket
-import sys
 import tempfile
 import time
 from contextlib import contextmanager
@@ -28,12 +27,12 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 import tifffile
-from tqdm.auto import tqdm
 
 from bench.core.errors import BenchError, DatasetError
 from bench.core.files import file_hash
 from bench.core.params import params_dict
 from bench.core.plugins import PROFILES
+from bench.core.progress import note
 
 # Bump when rendering, flows, ground truth or the file layout change: old entries are rebuilt.
 SYNTHESIS_VERSION = 2
@@ -82,7 +81,7 @@ def _umask() -> int:
 
 
 def announce(text: str) -> None:
-    tqdm.write(text, file=sys.stderr)
+    note(text)
 
 
 def _process_alive(pid: int) -> bool:
@@ -266,11 +265,33 @@ def check_entry(path: Path) -> EntryProblem | None:
     return None
 
 
+def import_command(path: Path, meta: dict[str, Any]) -> str:
+    """The ``datasets import`` command that imports the recording at ``path`` again (from its meta.json)."""
+    path, times = Path(path), [float(t) for t in meta.get("times_s") or []]
+    sources = meta.get("sources") or []
+    name = str(meta.get("dataset", "NAME"))
+    if len(sources) < 1 + len(times) or not times:
+        return (f"python -m bench datasets import {shlex.quote(name)} --images FRAMES --calibration CSV "
+                f"--out {shlex.quote(str(path.parent))}")
+    calibration, images, reference = sources[0], sources[1:1 + len(times)], sources[1 + len(times):]
+    words = ["python", "-m", "bench", "datasets", "import", name, "--images", *images, "--calibration", calibration,
+             *(["--reference", reference[0]] if reference else []),
+             "--times", ",".join(repr(t) for t in times), "--contrast", str(meta.get("contrast", "bright")),
+             "--dark-offset", repr(float(meta.get("camera", {}).get("dark_offset_counts", 0.0))),
+             "--background", str(meta.get("preprocess", {}).get("background", "fit")),
+             "--optics", "none" if meta.get("psf", {}).get("model") == "none" else "fimic",
+             "--grid", str((meta.get("eval_grid", {}).get("shape") or [256])[0]), "--out", str(path.parent)]
+    return " ".join(shlex.quote(w) for w in words)
+
+
 def rebuild_command(path: Path) -> str:
-    """The ``datasets build`` command that rebuilds the entry at ``path`` (from its meta.json)."""
+    """The ``datasets build`` command that rebuilds the entry at ``path`` (from its meta.json); for an imported
+    recording, the ``datasets import`` command that imports it again."""
     path = Path(path)
     try:
         meta = read_meta(path)
+        if meta.get("kind") == "recording":
+            return import_command(path, meta)
         plugin = dataset_registry().get("datasets", meta["dataset"])
     except (BenchError, KeyError):
         return f"delete {path} and build it again with 'python -m bench datasets build NAME'"

@@ -109,6 +109,20 @@ class StoredRun:
         """The declared columns of every stored job."""
         return ResultStore(self.folder).read_columns()
 
+    def missing_artifacts(self) -> list[str]:
+        """One line per successful job whose artifacts are incomplete: the job and the files it lacks."""
+        table, store = self.rows(), ResultStore(self.folder)
+        if not len(table):
+            return []
+        lines = []
+        for key, rows in table.groupby("job_key", sort=True):
+            missing = store.missing_artifacts(str(key)) if (rows["status"] == "ok").all() else []
+            if missing:
+                row = rows.iloc[0]
+                lines.append(f"{row['method']} on {row['dataset']} (job {key}): {', '.join(missing)} missing from "
+                             f"{store.artifact_dir(str(key))}")
+        return lines
+
     def job(self, key: str) -> StoredJob:
         return StoredJob(str(key), ResultStore(self.folder).artifact_dir(str(key)))
 

@@ -30,8 +30,10 @@ import tifffile
 from bench.core.errors import CalibrationError, DatasetError, ParameterError
 from bench.core.files import file_hash, read_tiff, writable_dir
 from bench.core.geometry import FIMicGeometry
+from bench.core.memory import check_grid_memory
 from bench.core.optics import FIMicOptics
 from bench.core.plugins import PROFILES, Dataset
+from bench.core.progress import note
 from bench.store.preprocess import BACKGROUNDS
 from bench.core.problem import DEFAULT_BOUNDS_UM
 from bench.simulation.render_exact import paste
@@ -39,6 +41,7 @@ from bench.simulation.render_exact import paste
 KIND = "recording"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.]*$")
 _KEY_DIGITS = 12  # hex digits of the inputs key in an entry's folder name
+SATURATED_WARNING = 0.01  # fraction of saturated pixels in a frame's used views above which import warns
 
 
 @dataclass(frozen=True)
@@ -107,16 +110,34 @@ def _read_frame(file: Path, geometry: FIMicGeometry, what: str) -> tuple[np.ndar
         raise DatasetError(f"{what} {file} holds {frame.dtype} values; give the camera's 8- or 16-bit counts")
     n = geometry.ei_size_px
     stack_shape = (len(geometry.used_views), n, n)
+    full_scale = np.iinfo(frame.dtype).max
     if frame.shape == tuple(geometry.sensor_shape):
         sensor = frame.astype(np.uint16)
-        return sensor, np.stack([geometry.crop(sensor, v) for v in geometry.used_views])
+        stack = np.stack([geometry.crop(sensor, v) for v in geometry.used_views])
+        _check_exposure(stack, full_scale, f"{what} {file}")
+        return sensor, stack
     if frame.shape == stack_shape:
         stack = frame.astype(np.uint16)
+        _check_exposure(stack, full_scale, f"{what} {file}")
         return np.clip(np.rint(paste(stack, geometry)), 0, 65535).astype(np.uint16), stack
     h, w = geometry.sensor_shape
     raise DatasetError(f"{what} {file} is {frame.shape} px but the calibration expects a {w} × {h} (W × H) sensor "
                        f"frame or a stack {stack_shape} of its used views; give frames of the calibrated camera "
                        f"or its calibration")
+
+
+def _check_exposure(views: np.ndarray, full_scale: int, what: str) -> None:
+    """A :class:`DatasetError` when the used views of a frame are uniform (all zero, all saturated: no image);
+    a warning naming the frame when more than :data:`SATURATED_WARNING` of their pixels are saturated."""
+    low, high = int(views.min()), int(views.max())
+    if low == high:
+        state = "all zero" if high == 0 else "saturated" if high == full_scale else f"uniform ({high} counts)"
+        raise DatasetError(f"{what}: every pixel of the used views is {state}, so it holds no image; give the "
+                           f"frame of the tagged beamlets (check the exposure and the file)")
+    saturated = float(np.mean(views == full_scale))
+    if saturated > SATURATED_WARNING:
+        note(f"warning: {what}: {100 * saturated:.1f} % of the used views' pixels are saturated ({full_scale} "
+             f"counts); intensities there are clipped")
 
 
 def _instants(n_frames: int, dt_s: float | None, times_s: Sequence[float] | None) -> list[float]:
@@ -173,10 +194,15 @@ def import_recording(
     if not _NAME.match(name):
         raise ParameterError(f"recording name {name!r}: use letters, digits, '_' and '.', starting with a letter "
                              f"or digit")
-    from bench.core.registry import default_registry
+    from bench.core.registry import PROBLEM, default_registry
 
-    if name in default_registry().plugins["datasets"]:
-        raise ParameterError(f"recording name {name!r} is the name of a synthetic dataset; choose another")
+    registry = default_registry()
+    taken = {"datasets": "a synthetic dataset", "methods": "a method", "metrics": "a metric"}
+    owner = next((what for kind, what in taken.items() if name in registry.plugins[kind]),
+                 "the runner's settings (--set problem.binning=2)" if name == PROBLEM else None)
+    if owner is not None:
+        raise ParameterError(f"recording name {name!r} is the name of {owner}, so '--set {name}.KEY=VALUE' would "
+                             f"be ambiguous; choose another")
     if not images:
         raise ParameterError("give at least one frame (--images t0.tif [t1.tif ...])")
     if contrast not in ("bright", "bleached"):
@@ -192,6 +218,7 @@ def import_recording(
     if grid < 4:
         raise ParameterError(f"grid must be ≥ 4 voxels per axis, not {grid}")
     times = _instants(len(images), dt_s, times_s)
+    check_grid_memory(grid, len(times), f"recording {name!r}, --grid {grid}")
     try:
         geometry = FIMicGeometry.from_csv(calibration)
     except CalibrationError as exc:
@@ -204,15 +231,20 @@ def import_recording(
     inputs = [Path(calibration), *map(Path, images), *([Path(reference)] if reference is not None else [])]
     root = writable_dir(Path(root), "dataset folder", "choose a writable folder with --out DIR")
     final = root / f"{name}-{_inputs_key(name, inputs, settings)}"
-    if (final / "meta.json").is_file():
-        return final
-    from bench.store.entries import build_folder, publish, remove_stale_builds
+    from bench.store.entries import announce, build_folder, check_entry, publish, remove_stale_builds
 
+    damaged = check_entry(final) if (final / "meta.json").is_file() else None
+    if (final / "meta.json").is_file() and damaged is None:
+        return final
+    if damaged is not None:
+        announce(f"importing {final} again: {damaged}")
     remove_stale_builds(root)
     with build_folder(root, final) as work:
         _write(work, name, description, geometry, frames, ref, settings, [str(Path(f).resolve()) for f in inputs])
-        publish(work, final, replace=False)  # an entry imported meanwhile by another process is kept
+        # a damaged entry is replaced; a whole one imported meanwhile by another process is kept
+        publish(work, final, replace=damaged is not None)
     return final
+
 
 
 def _write(folder: Path, name: str, description: str, geometry: FIMicGeometry,

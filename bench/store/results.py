@@ -51,6 +51,7 @@ VOLUMES_FILE = "volumes.npz"
 ERROR_FILE = "error.txt"
 JOBS_FOLDER = "jobs"  # the job cache under a results root
 ARTIFACT_SIZE = 64  # voxels: artifact volumes are at most 64³
+REQUIRED_ARTIFACTS = (VOLUMES_FILE, COLUMNS_FILE)  # what every ok job's artifact folder holds
 
 
 def downsample(volume: np.ndarray, size: int = ARTIFACT_SIZE) -> np.ndarray:
@@ -148,12 +149,20 @@ class ResultStore:
         return self.artifacts_root / job_key
 
     def job_status(self, job_key: str) -> str | None:
-        """``"ok"`` when the job is stored with every row ok, ``"failed"`` when stored otherwise, else None."""
+        """``"ok"`` when the job is stored with every row ok and its artifacts whole, ``"failed"`` when stored
+        otherwise, else None (not stored, or ok with an artifact missing: to be linked or computed again)."""
         path = self.part_path(job_key)
         if not path.exists():
             return None
-        status = pd.read_parquet(path, columns=["status"])["status"]
-        return "ok" if len(status) and (status == "ok").all() else "failed"
+        status = read_table(path, "job part", f"delete it (rm {path}) and run the same command again")["status"]
+        if not (len(status) and (status == "ok").all()):
+            return "failed"
+        return None if self.missing_artifacts(job_key) else "ok"
+
+    def missing_artifacts(self, job_key: str) -> list[str]:
+        """The artifacts an ok job must have (:data:`REQUIRED_ARTIFACTS`) that its folder lacks."""
+        folder = self.artifact_dir(job_key)
+        return [name for name in REQUIRED_ARTIFACTS if not (folder / name).is_file()]
 
     def write_artifacts(
         self,
@@ -243,7 +252,8 @@ class ResultStore:
     def read_parts(self) -> pd.DataFrame:
         """Every stored row, concatenated from the part files."""
         parts = sorted(self.parts_dir.glob("*.parquet")) if self.parts_dir.exists() else []
-        tables = [pd.read_parquet(path) for path in parts]
+        tables = [read_table(path, "job part", f"delete it (rm {path}) and run the same command again")
+                  for path in parts]
         return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
 
     def rebuild(self) -> Path:
@@ -262,7 +272,18 @@ class ResultStore:
     def read(self) -> pd.DataFrame:
         """The run's result table (``results.parquet``; the parts if it is not yet written)."""
         path = self.run_dir / RESULTS_FILE
-        return pd.read_parquet(path) if path.exists() else self.read_parts()
+        if not path.exists():
+            return self.read_parts()
+        return read_table(path, "results file", f"delete it (rm {path}): it is rebuilt from the run's parts")
+
+
+def read_table(path: Path, what: str, repair: str) -> pd.DataFrame:
+    """The parquet table at ``path``; a :class:`BenchError` naming it and ``repair`` when it cannot be read."""
+    try:
+        return pd.read_parquet(path)
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise BenchError(f"{what} {path} is damaged ({reason}); {repair}") from None
 
 
 def job_cache(results_root: str | Path) -> ResultStore:
