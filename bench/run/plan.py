@@ -261,8 +261,8 @@ def _check_method_views(methods: tuple[Choice, ...], geometry: FIMicGeometry) ->
         missing = [n for n in chosen or () if n not in geometry.view_numbers]
         if missing:
             raise ParameterError(f"{choice.name}.views={text} names view(s) {missing} that this run does not have "
-                                 f"(views {list(geometry.view_numbers)}); add them to --views or set "
-                                 f"{choice.name}.views={geometry.central_view}")
+                                 f"(views {list(geometry.view_numbers)}); add them to --views or give "
+                                 f"--set {choice.name}.views={geometry.central_view}")
 
 
 def make_plan(
