@@ -17,3 +17,7 @@ allowed import directions, which ``tests/test_architecture.py`` enforces):
 The plug-ins (methods, datasets, metrics) live in the repository's ``methods/``,
 ``datasets/`` and ``metrics/`` folders and install as ``bench.builtin``.
 """
+
+from bench.core.threads import set_environment as _set_thread_environment
+
+_set_thread_environment()  # before torch, numba or BLAS load their runtimes (bench.core.threads)

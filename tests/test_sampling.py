@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.neural.sampling import DepthProposal, RaySampler, occupancy_from_images
+from bench.neural.sampling import DepthProposal, PixelProposal, RaySampler, occupancy_from_images
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_training import tiny_case  # noqa: E402  (the tiny ray-integrated beamlet problem)
@@ -58,3 +58,22 @@ def test_occupancy_from_the_images_holds_the_beamlets_and_little_else():
     bright = truth.max(axis=0) > 0.5  # the tiny truth lives on a 32³ grid over the same box
     assert occupancy[bright].all()
     assert occupancy.mean() < 0.35
+
+
+def test_the_per_pixel_proposal_draws_what_the_grid_proposal_draws():
+    bounds = ((-768.0, 768.0), (-768.0, 768.0), (-900.0, 900.0))
+    generator = torch.Generator().manual_seed(3)
+    occupancy = (torch.rand((16, 16, 16), generator=generator) > 0.8).float()
+    grid = DepthProposal(occupancy, bounds)
+    n = 500
+    x0, y0 = (torch.rand(n, generator=generator) - 0.5) * 1600, (torch.rand(n, generator=generator) - 0.5) * 1600
+    a_x, a_y = (torch.rand(n, generator=generator) - 0.5) * 0.6, (torch.rand(n, generator=generator) - 0.5) * 0.6
+    near, far = torch.full((n,), -900.0), torch.full((n,), 900.0)
+    packed = PixelProposal.of_rays(grid, x0, y0, a_x, a_y, near, far, chunk=128)  # several chunks
+    pixels = torch.randint(n, (300,), generator=generator)
+    assert torch.equal(packed.occupancy(pixels), grid.ray_occupancy(x0, y0, a_x, a_y, near, far)[pixels])
+    state = generator.get_state()
+    z, weights = packed.sample(pixels, near[pixels], far[pixels], 8, generator)
+    generator.set_state(state)
+    expected = grid.sample(x0[pixels], y0[pixels], a_x[pixels], a_y[pixels], near[pixels], far[pixels], 8, generator)
+    assert torch.equal(z, expected[0]) and torch.equal(weights, expected[1])

@@ -14,7 +14,6 @@ from typing import Callable
 import torch
 
 from bench.neural.rays import sample_points, stratified_depths
-from bench.neural.sampling import DepthProposal
 
 Field = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -30,18 +29,18 @@ def render(
     t: torch.Tensor,
     samples: int,
     generator: torch.Generator | None = None,
-    proposal: DepthProposal | None = None,
+    depths: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Rendered intensities (R,) of R rays x(z) = x0 − a_x·z, y(z) = y0 − a_y·z over [z_near, z_far].
 
     ``field(points_um (N, 3), t (N,))`` returns E (N,) per µm of depth; ``t``
     (R,) is each ray's normalised time. With a ``generator`` the depths are
-    jittered within their strata (training), else stratum midpoints. With a
-    ``proposal`` as well, the depths follow it and each sample is weighted by
-    its inverse density (:class:`bench.neural.sampling.DepthProposal`).
+    jittered within their strata (training), else stratum midpoints. Given
+    ``depths`` (z (R, S) µm, weights (R, S) µm), e.g. drawn from a depth
+    proposal (:class:`bench.neural.sampling.PixelProposal`), they replace both.
     """
-    if proposal is not None and generator is not None:
-        z, weights = proposal.sample(x0_um, y0_um, a_x, a_y, z_near_um, z_far_um, samples, generator)
+    if depths is not None:
+        z, weights = depths
     else:
         z, dz = stratified_depths(z_near_um, z_far_um, samples, generator)
         weights = dz[:, None]

@@ -109,22 +109,70 @@ class DepthProposal:
             index.append(i.clamp(0, n - 1))
         return torch.where(inside, self.occupancy[index[0], index[1], index[2]], 0.0)
 
+    def ray_occupancy(self, x0: torch.Tensor, y0: torch.Tensor, a_x: torch.Tensor, a_y: torch.Tensor,
+                      z_near: torch.Tensor, z_far: torch.Tensor) -> torch.Tensor:
+        """Occupancy (R, DEPTH_BINS) at the centres of each ray's depth bins."""
+        width = ((z_far - z_near) / DEPTH_BINS)[:, None]
+        centres = z_near[:, None] + (torch.arange(DEPTH_BINS, device=z_near.device) + 0.5) * width
+        points = torch.stack([x0[:, None] - a_x[:, None] * centres, y0[:, None] - a_y[:, None] * centres,
+                              centres], dim=-1)
+        return self._lookup(points)
+
     def sample(self, x0: torch.Tensor, y0: torch.Tensor, a_x: torch.Tensor, a_y: torch.Tensor,
                z_near: torch.Tensor, z_far: torch.Tensor, samples: int, generator: torch.Generator
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Depths (R, S) drawn from q(z) ∝ floor + occupancy along each ray, and their weights 1/(S·q) in µm."""
-        length = (z_far - z_near)[:, None]
-        width = length / DEPTH_BINS
-        centres = z_near[:, None] + (torch.arange(DEPTH_BINS, device=z_near.device) + 0.5) * width
-        points = torch.stack([x0[:, None] - a_x[:, None] * centres, y0[:, None] - a_y[:, None] * centres,
-                              centres], dim=-1)
-        mass = DEPTH_FLOOR + self._lookup(points)
-        mass = mass / mass.sum(dim=-1, keepdim=True)
-        cdf = torch.cat([torch.zeros_like(mass[:, :1]), torch.cumsum(mass, dim=-1)], dim=-1)
-        u = (torch.arange(samples, device=z_near.device)
-             + torch.rand((len(z_near), samples), generator=generator).to(z_near.device)) / samples
-        bins = (torch.searchsorted(cdf, u.contiguous(), right=True) - 1).clamp(0, DEPTH_BINS - 1)
-        chosen = torch.gather(mass, 1, bins)
-        within = (u - torch.gather(cdf, 1, bins)) / chosen
-        z = z_near[:, None] + (bins + within.clamp(0, 1)) * width
-        return z, width / (samples * chosen)
+        return proposal_depths(self.ray_occupancy(x0, y0, a_x, a_y, z_near, z_far), z_near, z_far, samples,
+                               generator)
+
+
+def proposal_depths(occupancy: torch.Tensor, z_near: torch.Tensor, z_far: torch.Tensor, samples: int,
+                    generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depths (R, S) from q(z) ∝ floor + ``occupancy`` (R, DEPTH_BINS) along each ray, and weights 1/(S·q) in µm."""
+    width = ((z_far - z_near) / DEPTH_BINS)[:, None]
+    mass = DEPTH_FLOOR + occupancy
+    mass = mass / mass.sum(dim=-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(mass[:, :1]), torch.cumsum(mass, dim=-1)], dim=-1)
+    u = (torch.arange(samples, device=z_near.device)
+         + torch.rand((len(z_near), samples), generator=generator).to(z_near.device)) / samples
+    bins = (torch.searchsorted(cdf, u.contiguous(), right=True) - 1).clamp(0, DEPTH_BINS - 1)
+    chosen = torch.gather(mass, 1, bins)
+    within = (u - torch.gather(cdf, 1, bins)) / chosen
+    z = z_near[:, None] + (bins + within.clamp(0, 1)) * width
+    return z, width / (samples * chosen)
+
+
+@dataclass
+class PixelProposal:
+    """The depth proposal of every pixel's ray, looked up once: its DEPTH_BINS occupancy bits in one int64.
+
+    A pixel's ray never changes during training, so the occupancy along it is
+    read from the grid once (:meth:`of_rays`) and each iteration only unpacks
+    the bits of the rays it draws: 8 bytes per pixel (24 MB for the 3 M px of
+    19 full-resolution EIs).
+    """
+
+    bits: torch.Tensor  # (P,) int64, bit k = occupancy of depth bin k
+
+    @classmethod
+    def of_rays(cls, proposal: DepthProposal, x0: torch.Tensor, y0: torch.Tensor, a_x: torch.Tensor,
+                a_y: torch.Tensor, z_near: torch.Tensor, z_far: torch.Tensor, chunk: int = 1 << 16) -> "PixelProposal":
+        """The bits of P rays (all (P,) tensors), looked up ``chunk`` rays at a time."""
+        shifts = torch.arange(DEPTH_BINS, device=x0.device, dtype=torch.int64)
+        parts = []
+        for start in range(0, len(x0), chunk):
+            part = slice(start, start + chunk)
+            occupied = proposal.ray_occupancy(x0[part], y0[part], a_x[part], a_y[part], z_near[part], z_far[part])
+            parts.append(((occupied > 0).to(torch.int64) << shifts).sum(dim=-1))  # distinct powers of 2: an OR
+        bits = torch.cat(parts) if parts else torch.zeros(0, dtype=torch.int64, device=x0.device)
+        return cls(bits)
+
+    def occupancy(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Occupancy (R, DEPTH_BINS), 0 or 1, of the rays of ``pixels`` (R,)."""
+        shifts = torch.arange(DEPTH_BINS, device=pixels.device, dtype=torch.int64)
+        return ((self.bits[pixels, None] >> shifts) & 1).to(torch.float32)
+
+    def sample(self, pixels: torch.Tensor, z_near: torch.Tensor, z_far: torch.Tensor, samples: int,
+               generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Depths (R, S) and weights of the rays of ``pixels``, as :meth:`DepthProposal.sample` draws them."""
+        return proposal_depths(self.occupancy(pixels), z_near, z_far, samples, generator)

@@ -50,7 +50,7 @@ from bench.core.progress import progress_bar
 from bench.neural.field import NeuralField
 from bench.neural.rays import RayTable
 from bench.neural.render import render
-from bench.neural.sampling import DepthProposal, RaySampler, occupancy_from_images
+from bench.neural.sampling import DepthProposal, PixelProposal, RaySampler, occupancy_from_images
 from bench.core.problem import EvalGrid, Problem, Reconstruction
 from bench.neural.checkpoint import Checkpoint, TrainingState
 
@@ -206,15 +206,17 @@ def _to_device(rays: RayTable, device: torch.device) -> RayTable:
 
 def render_pixels(
     field: nn.Module, data: TrainingData, pixels: torch.Tensor, instants: torch.Tensor, samples: int,
-    generator: torch.Generator | None = None, proposal: DepthProposal | None = None,
+    generator: torch.Generator | None = None, proposal: PixelProposal | None = None,
 ) -> torch.Tensor:
-    """Rendered normalised intensities of ``pixels`` at ``instants`` (both (R,) on the device)."""
+    """Rendered normalised intensities of ``pixels`` at ``instants`` (both (R,) on the device); depths drawn from
+    ``proposal`` when training (a ``generator``)."""
     r = data.rays
     views = data.view_of(pixels)
-    return render(
-        field, r.x0_um[pixels], r.y0_um[pixels], r.a_x[views], r.a_y[views],
-        r.z_near_um[pixels], r.z_far_um[pixels], data.times[instants], samples, generator, proposal,
-    )
+    z_near, z_far = r.z_near_um[pixels], r.z_far_um[pixels]
+    depths = (proposal.sample(pixels, z_near, z_far, samples, generator)
+              if proposal is not None and generator is not None else None)
+    return render(field, r.x0_um[pixels], r.y0_um[pixels], r.a_x[views], r.a_y[views], z_near, z_far,
+                  data.times[instants], samples, generator, depths)
 
 
 # ------------------------------------------------------------------ metrics
@@ -274,7 +276,7 @@ def make_optimizer(field: nn.Module, learning_rate: float) -> torch.optim.Adam:
 
 def training_step(
     field: nn.Module, optimizer: torch.optim.Optimizer, data: TrainingData, rays: int, samples: int,
-    generator: torch.Generator, sampler: RaySampler | None = None, proposal: DepthProposal | None = None,
+    generator: torch.Generator, sampler: RaySampler | None = None, proposal: PixelProposal | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Draw ``rays`` (instant, pixel) pairs (uniformly, or from ``sampler``), render them and take one step.
 
@@ -303,12 +305,17 @@ def _finite(model: nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in model.parameters())
 
 
-def _proposal(problem: Problem, params: TrainingParams, device: torch.device) -> DepthProposal | None:
-    """The depth proposal of ``depth_sampling = "occupancy"`` (the images' back-projected occupancy), else None."""
+def _proposal(problem: Problem, data: TrainingData, params: TrainingParams, device: torch.device
+              ) -> PixelProposal | None:
+    """The depth proposal of ``depth_sampling = "occupancy"`` (the images' back-projected occupancy) along every
+    pixel's ray, else None."""
     if params.depth_sampling != "occupancy":
         return None
     occupancy = occupancy_from_images(problem.geometry, problem.images, problem.eval_grid.bounds_um)
-    return DepthProposal(torch.from_numpy(occupancy.astype(np.float32)).to(device), problem.eval_grid.bounds_um)
+    grid = DepthProposal(torch.from_numpy(occupancy.astype(np.float32)).to(device), problem.eval_grid.bounds_um)
+    r = data.rays
+    views = data.view_of(torch.arange(len(r.x0_um), device=device))
+    return PixelProposal.of_rays(grid, r.x0_um, r.y0_um, r.a_x[views], r.a_y[views], r.z_near_um, r.z_far_um)
 
 
 def _per_instant_loss(squared: torch.Tensor, instants: torch.Tensor, n_instants: int) -> np.ndarray:
@@ -352,7 +359,7 @@ def train_field(
     )
     sampler = (RaySampler.by_intensity(data.targets, data.train_pixels, params.uniform_fraction)
                if params.ray_sampling == "intensity" else None)
-    proposal = _proposal(problem, params, device)
+    proposal = _proposal(problem, data, params, device)
     checkpoint = Checkpoint.of(params.checkpoint_dir, method, params, problem, implementation)
     resumed_from = checkpoint.restore(state, device)
     eval_s = 0.0

@@ -33,7 +33,9 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
 import numpy as np
 import pandas as pd
 
+from bench.core import threads as threads_policy
 from bench.core.errors import BenchError
+from bench.run.warm_up import warm_up
 from bench.core.progress import note, progress_bar
 from bench.scoring.evaluation import Evaluator, Monitor, check_volumes
 from bench.core.params import params_dict
@@ -116,6 +118,7 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
     ``trace``); KeyboardInterrupt passes through. Wall and CPU time exclude
     the engine's scoring of iterates.
     """
+    threads_policy.apply()
     evaluator = Evaluator(metrics, problem, truth)
     monitor = Monitor(evaluator)
     recon: Reconstruction | None = None
@@ -285,13 +288,9 @@ def execute(spec: JobSpec) -> tuple[str, bool]:
         return job.key, _compute_once(cache, job.key, spec.since, compute)
 
 
-def _limit_threads(threads: int) -> None:
-    """Share the cores between pool workers (torch and numba)."""
-    import numba
-    import torch
-
-    torch.set_num_threads(threads)
-    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+def _worker_threads(threads: int) -> None:
+    """Share the cores between pool workers: the thread policy of :mod:`bench.core.threads` with ``threads``."""
+    os.environ[threads_policy.THREADS_VAR] = str(threads)
 
 
 def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
@@ -308,9 +307,9 @@ def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
 def _run_pool(specs: list[JobSpec], workers: int, on_done: Callable[[str, bool], None]) -> None:
     """Run the jobs in fresh worker processes (spawned: forking after OpenMP, torch or numba threads ran here,
     e.g. to build a dataset, can kill the child)."""
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = max(1, threads_policy.policy_threads() // workers)
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_limit_threads, initargs=(threads,)) as pool:
+                             initializer=_worker_threads, initargs=(threads,)) as pool:
         futures = [pool.submit(execute, spec) for spec in specs]
         for future in as_completed(futures):
             on_done(*future.result())
@@ -413,6 +412,8 @@ def execute_jobs(
             paths[dataset.key] = Path(ensure_dataset(dataset.name, root=Path(data_root),
                                                      overrides=dict(dataset.overrides),
                                                      profile=item.plan.profile, progress=progress, **options))
+    if executor == "local":
+        warm_up()  # compiled here once, so that no job's time holds numba's compilation (module bench.run.warm_up)
     if executor == "local" and workers <= 1:
         cases: dict[tuple, tuple[Problem, Truth]] = {}
 
