@@ -10,9 +10,13 @@ whole angular range. Every subset is a :class:`bench.recon.operator.FIMicOperato
 of its views; PyLops and PyProximal have no EM solver, so the update is
 written here with the engine's :func:`bench.recon.classical.multiplicative_update`.
 One iteration costs one forward and one back-projection of every view. The
-held-out prediction is each subset's projection at its visit (the volume
-before that subset's update): no extra projection. Start: the uniform
-volume carrying the measured intensity; ``subsets = 1`` is plain RLD.
+first subset's forward is taken at the end of a sweep, not the start of the
+next: it is then A_S₀·x of the finished iterate, so the held-out error is
+scored exactly on the first subset's views (``scored_views``, a quarter of
+the views with 4 subsets, spread over the whole angular range) at no extra
+projection. The other subsets' projections belong to partly updated volumes
+and are not scored. Start: the uniform volume carrying the measured
+intensity; ``subsets = 1`` is plain RLD.
 
 References
 ----------
@@ -66,18 +70,20 @@ class _OSEM:
         self.data = [images[index] * w[index] for index in self.index]
         self.inv_sensitivity = [reciprocal(op.rmatvec(op.weights.ravel())) for op in self.ops]
         self.volume = np.where(projector.ones_adjoint > 0, uniform_level(projector, images), 0).astype(np.float32)
-        self._projection = projector.forward(self.volume)
+        self.scored_views = self.index[0]
+        self._first = self.ops[0].matvec(self.volume.reshape(-1)).reshape(self.ops[0].dimsd)
 
     def step(self) -> None:
         flat = self.volume.reshape(-1)
-        for op, index, data, inv in zip(self.ops, self.index, self.data, self.inv_sensitivity):
-            estimate = op.matvec(flat).reshape(op.dimsd)
-            self._projection[index] = op.last_projection
+        for s, (op, data, inv) in enumerate(zip(self.ops, self.data, self.inv_sensitivity)):
+            estimate = self._first if s == 0 else op.matvec(flat).reshape(op.dimsd)
             ratio = np.divide(data, estimate, out=np.zeros_like(estimate), where=estimate > 0)
             multiplicative_update(flat, op.rmatvec(ratio.ravel()), inv, np.float32(1))
+        self._first = self.ops[0].matvec(flat).reshape(self.ops[0].dimsd)  # the next sweep's, and the score's
 
     def projection(self) -> np.ndarray:
-        return self._projection
+        """A_S₀·x of the current iterate, the views ``scored_views``."""
+        return self.ops[0].last_projection
 
 
 class OSEM(HeldOutMethod):

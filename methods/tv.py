@@ -3,24 +3,30 @@
     min_x ½‖R^½(A_W·x − W·b)‖² + λ·TV(x)   subject to x ≥ 0
 
 with TV(x) = Σ |∇x|₂ (isotropic, forward differences, one voxel as unit)
-and R = 1/(A_W·1), SIRT's weighting of the fit (:func:`bench.recon.operator.sirt_scaled`).
-PyProximal's ``PrimalDual`` (Chambolle & Pock 2011) runs on z = C^-½·x
-(SIRT's column scaling as a diagonal preconditioner), K = [R^½A_W·C^½;
-γ·∇·C^½] with γ making both blocks of norm ≤ 1, so τ = μ = 0.99/√2.
+and R = 1/(A_W·1) per pixel, SIRT's weighting of the fit (W: 0 on the
+held-out pixels). PyProximal's ``PrimalDual`` (Chambolle & Pock 2011) runs
+on K = [R^½A_W; γ·∇] with both blocks of norm ≤ L, L² = max(A_Wᵀ·W·1) (a
+bound on ‖R^½A_W‖² by Schur's test, tight within a few % here), γ = L/√12,
+so τ = μ = 0.99/(√2·L); x₀ is the uniform volume carrying the measured
+intensity. (Scaling x by SIRT's C^½ instead, as :mod:`methods.sirt` does,
+makes γ as small as the least-seen voxel allows, and the TV dual then needs
+hundreds of iterations to reach its bound.)
 
-λ is ``weight`` × the data's own scale s = mean |Aᵀ·R·W·b| over the seen voxels
-(gradient units, so the weights are dimensionless); the weight is picked
-from ``weights`` by the held-out error, the iteration count too
-(:mod:`bench.recon.holdout`). Per iteration one forward and one
-back-projection; the held-out prediction follows from the solver's
-projection of its extrapolated iterate x̄ = x + θ(x − x_old):
+λ is ``weight`` × the data's own scale s = mean |A_Wᵀ·R·W·b| over the seen
+voxels (the gradient of the fit at x = 0, so the weights are
+dimensionless); the weight is picked from ``weights`` by the held-out
+error, the iteration count too (:mod:`bench.recon.holdout`). Per iteration
+one forward and one back-projection; the held-out prediction follows from
+the solver's projection of its extrapolated iterate x̄ = x + θ(x − x_old):
 A·x_k = (A·x̄_k + θ·A·x_{k−1})/(1 + θ).
 
 References
 ----------
 A. Chambolle and T. Pock, "A first-order primal-dual algorithm for convex
 problems with applications to imaging", J. Math. Imaging Vis. 40 (2011);
-E. Y. Sidky and X. Pan, Phys. Med. Biol. 53 (2008) (TV in limited-angle CT).
+E. Y. Sidky, J. H. Jørgensen and X. Pan, "Convex optimization problem
+prototyping for image reconstruction in computed tomography with the
+Chambolle–Pock algorithm", Phys. Med. Biol. 57 (2012).
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ import pyproximal
 from pyproximal.optimization.cls_primaldual import PrimalDual
 
 from bench.core.errors import ParameterError
-from bench.recon.operator import FIMicOperator, sirt_scaled
+from bench.recon.classical import reciprocal, uniform_level
+from bench.recon.operator import FIMicOperator, ray_sums
 from bench.recon.projector import ShiftAddProjector
 from bench.recon.regularised import HeldOutMethod, HeldOutParams
 
@@ -47,7 +54,7 @@ class TVParams(HeldOutParams):
 
     iterations: int = 100
     """Most Chambolle–Pock iterations per instant and weight."""
-    weights: str = "0.01,0.03,0.1,0.3"
+    weights: str = "0.1,0.3,1,3"
     """TV weights to choose from by held-out error, dimensionless (× the data's scale s), comma-separated."""
     eval_every: int = 5
     """Hand the volumes to the engine for scoring every this many iterations."""
@@ -66,27 +73,30 @@ class _TV:
     def __init__(self, projector: ShiftAddProjector, images: np.ndarray, weights: np.ndarray | None,
                  weight: float) -> None:
         self.op = FIMicOperator(projector, weights)
-        scaled, self.col, row = sirt_scaled(self.op)
+        rays, sensitivity = ray_sums(self.op)
+        row = np.sqrt(reciprocal(rays))
         data = (row * (images if weights is None else images * weights)).ravel()
-        back = self.op.rmatvec(row.ravel() * data)
-        seen = self.col.ravel() > 0
+        fit = pylops.Diagonal(row.ravel(), dtype="float32") @ self.op
+        seen = sensitivity.ravel() > 0
+        back = fit.rmatvec(data)
         lam = weight * float(np.abs(back[seen]).mean()) if seen.any() else 0.0
-        gamma = 1.0 / (math.sqrt(12.0) * max(float(self.col.max()), 1e-30))
+        norm = math.sqrt(max(float(sensitivity.max()), 1e-30))
+        gamma = norm / math.sqrt(12.0)
         gradient = pylops.Gradient(projector.shape, edge=False, kind="forward", dtype="float32")
-        tv_block = gamma * gradient @ pylops.Diagonal(self.col.ravel())
-        n_pix, n_vox = data.size, self.col.size
+        start = np.where(seen, uniform_level(projector, images), 0).astype(np.float32)
         self.solver = PrimalDual()
-        step = 0.99 / math.sqrt(2.0)
+        step = 0.99 / (math.sqrt(2.0) * norm)
         self.x, self.xhat, self.y = self.solver.setup(
-            pyproximal.Box(lower=0), pyproximal.VStack([pyproximal.L2(b=data), pyproximal.L21(ndim=3, sigma=lam / gamma)],
-                                                       nn=[n_pix, 3 * n_vox]),
-            pylops.VStack([scaled, tv_block]), x0=np.zeros(n_vox, dtype=np.float32), tau=step, mu=step,
-            theta=THETA, gfirst=False)
-        self._projection = np.zeros(projector.image_shape, dtype=np.float32)
+            pyproximal.Box(lower=0),
+            pyproximal.VStack([pyproximal.L2(b=data), pyproximal.L21(ndim=3, sigma=lam / gamma)],
+                              nn=[data.size, 3 * start.size]),
+            pylops.VStack([fit, np.float32(gamma) * gradient]), x0=start, tau=step, mu=step, theta=THETA,
+            gfirst=False)
+        self._projection = self.op.last_projection  # A·x₀, from the setup's objective
 
     @property
     def volume(self) -> np.ndarray:
-        return (self.col.ravel() * self.x).reshape(self.op.dims).astype(np.float32, copy=False)
+        return self.x.reshape(self.op.dims)
 
     def step(self) -> None:
         self.x, self.xhat, self.y = self.solver.step(self.x, self.xhat, self.y)

@@ -61,6 +61,14 @@ class FIMicOperator(pylops.LinearOperator):
         return self.projector.adjoint(images, out=np.empty(self.dims, dtype=np.float32)).ravel()
 
 
+def ray_sums(operator: FIMicOperator) -> tuple[np.ndarray, np.ndarray]:
+    """(A_W·1 per pixel, A_Wᵀ·W·1 per voxel): the ray sums and the sensitivities of the weighted operator."""
+    projector, weights = operator.projector, operator.weights
+    if weights is None:
+        return projector.ones_forward, projector.ones_adjoint
+    return projector.ones_forward * weights, projector.adjoint(weights)
+
+
 def sirt_scaled(operator: FIMicOperator) -> tuple[pylops.LinearOperator, np.ndarray, np.ndarray]:
     """B = R^½·A_W·C^½ with R = 1/(A_W·1) per pixel and C = 1/(A_Wᵀ·1) per voxel (0 where unseen).
 
@@ -68,13 +76,8 @@ def sirt_scaled(operator: FIMicOperator) -> tuple[pylops.LinearOperator, np.ndar
     is safe; gradient steps on z with x = C^½·z are SIRT's (Gregor & Benson
     2008), and the data term ½‖R^½(A_W·x − W·b)‖² is SIRT's weighted fit.
     """
-    projector, weights = operator.projector, operator.weights
-    if weights is None:
-        rays, sensitivity = projector.ones_forward, projector.ones_adjoint
-    else:
-        rays = projector.ones_forward * weights
-        sensitivity = projector.adjoint(weights)
+    rays, sensitivity = ray_sums(operator)
     row = np.sqrt(reciprocal(rays))
     col = np.sqrt(reciprocal(sensitivity))
-    scaled = pylops.Diagonal(row.ravel()) @ operator @ pylops.Diagonal(col.ravel())
+    scaled = pylops.Diagonal(row.ravel(), dtype="float32") @ operator @ pylops.Diagonal(col.ravel(), dtype="float32")
     return scaled, col, row

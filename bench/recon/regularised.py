@@ -11,7 +11,9 @@ no improvement and returns its best iterate.
 
 A method supplies :meth:`HeldOutMethod.solver`, an object with ``step()``,
 ``volume`` (the current iterate, (nz, ny, nx) float32) and ``projection()``
-(A·volume on all pixels, from the solver's own work where it can), and may
+(A·volume on all pixels, from the solver's own work where it can; a solver
+whose own work projects only some views exactly, OSEM's, names them in
+``scored_views`` and returns those views, and the scores cover them), and may
 list weights to try in :meth:`HeldOutMethod.candidates`; each candidate is
 run in turn (iterations counted across candidates, so the history and
 ``time_budget_s`` cover the whole search), and the candidate whose best
@@ -19,7 +21,7 @@ iterate has the lowest held-out error, averaged over the instants, wins.
 
 History columns: ``instant``, ``iteration`` (over all candidates; 0 = the
 start of the first), ``wall_s``, ``residual`` (‖b − A·x‖/‖b‖ over all
-pixels), ``heldout_error`` (:func:`bench.recon.holdout.heldout_error`),
+pixels, or over ``scored_views``), ``heldout_error`` (:func:`bench.recon.holdout.heldout_error`),
 ``weight`` (the candidate, NaN when the method has none). The last iterate
 handed to the monitor is the returned one: the best of the chosen candidate.
 """
@@ -63,6 +65,7 @@ class HeldOutParams(ClassicalParams):
 
 class Solver(Protocol):
     volume: np.ndarray
+    # A solver may also hold ``scored_views``, the indices of the views ``projection()`` returns (absent: all).
 
     def step(self) -> None: ...
 
@@ -73,6 +76,10 @@ class _Track:
     """One instant's run of one candidate: its solver, held-out mask, stopping rule and best iterate."""
 
     def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None, patience: int) -> None:
+        views = getattr(solver, "scored_views", None)
+        if views is not None:
+            images = images[views]
+            mask = None if mask is None else mask[views]
         self.solver, self.images, self.mask = solver, images, mask
         self.stopping = EarlyStopping(patience)
         self.best: np.ndarray | None = None
@@ -137,7 +144,8 @@ class HeldOutMethod(ClassicalMethod):
                 weight = math.nan if candidate is None else candidate
                 rows += [{"instant": i, "iteration": iteration, "wall_s": wall_s, **s, "weight": weight}
                          for i, s in enumerate(scores)]
-                out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s
+                # Like ClassicalMethod, at least one iteration: a budget spent on the setup still steps once.
+                out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s and local > 0
                 finished = local == p.iterations or all(t.done for t in tracks) or out_of_time
                 if monitor is not None and iteration % p.eval_every == 0 and not finished:
                     current = [t.solver.volume for t in tracks]
