@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import math
+import re
 import os
+from pathlib import Path
 
+import numpy as np
 import pandas as pd
+import pytest
 
 from bench.core.columns import Column
 from bench.report.leaderboard import build, leaderboard_text
@@ -81,6 +86,85 @@ def test_the_leaderboard_of_a_quick_run_fits_in_100_columns(command_line, capsys
     assert longest <= 100, f"longest leaderboard line {longest} characters:\n{board}"
 
 
+def _demo_columns() -> tuple[Column, ...]:
+    """Every column a ``make demo`` job declares: the repository's metrics (default parameters), the engine's
+    own and the times to quality."""
+    from bench.core.columns import ENGINE_COLUMNS
+    from bench.core.registry import default_registry
+    from bench.scoring.time_to_quality import COLUMNS as TIME_TO_QUALITY
+
+    registry = default_registry()
+    metrics = [c for name in registry.names("metrics") for c in registry.get("metrics", name)().columns()]
+    return (*metrics, *ENGINE_COLUMNS, *TIME_TO_QUALITY)
+
+
+def _typical(column: Column, rng) -> float:
+    """A value of the size ``column`` takes in a quick run."""
+    if column.name.startswith("time_to_"):
+        return rng.choice([math.inf, 3.0 + 200 * rng.random()])
+    scale = {"MB": 2000.0, "s": 300.0, "µm": 400.0, "dB": 40.0}.get(column.unit, 1.0)
+    scale = 100.0 if "%" in column.unit or column.name == "iterations" else scale
+    return scale * rng.random()
+
+
+def _widest(column: Column, rng) -> float:
+    """A value that prints as wide as ``column``'s format allows for a sensible magnitude (negative, exponent)."""
+    if column.name.startswith("time_to_"):
+        return -1.23456e-5
+    return -123456.789 if "f" in column.digits else -1.23456e-5
+
+
+def _demo_table(value) -> pd.DataFrame:
+    """The rows of ``make demo`` (every method of methods/ on poiseuille and turbulent, lab imaging, two
+    instants), each declared column filled by ``value(column, rng)``, one failed job and a metric warning."""
+    from bench.core.registry import default_registry
+
+    registry, rng, declared = default_registry(), np.random.default_rng(0), _demo_columns()
+    rows = []
+    for dataset in ("poiseuille", "turbulent"):
+        for method in registry.names("methods"):
+            baseline = bool(getattr(registry.get("methods", method), "baseline", False))
+            failed = (method, dataset) == ("hash", "turbulent")
+            for instant in (0, 1):
+                rows.append({
+                    "dataset": dataset, "method": method, "job_key": f"{method}-{dataset}", "instant": instant,
+                    "status": "failed" if failed else "ok", "baseline": baseline,
+                    "error": "RuntimeError: CUDA out of memory while allocating the hash table of level 11 "
+                             "(tried to allocate 2.00 GiB)" if failed else "",
+                    "metric_warnings": "velocity: 40 % of the slices rejected (no correlation peak above the "
+                                       "noise)" if method == "zsmear" else "",
+                    "dataset_params": json.dumps({"preset": "lab", "grid": 64}),
+                    **{c.name: math.nan if failed else value(c, rng) for c in declared},
+                })
+    return pd.DataFrame(rows)
+
+
+@pytest.mark.parametrize("value", [_typical, _widest])
+def test_the_leaderboard_of_make_demo_fits_in_100_columns(value):
+    """A realistic table: every headline column the real metrics, the engine and the times to quality
+    declare, the method names of methods/; the longest line is measured."""
+    from bench.core.registry import default_registry
+
+    declared, table = _demo_columns(), _demo_table(value)
+    text = leaderboard_text(table, declared)
+    longest = max(text.splitlines(), key=len)
+    assert len(longest) <= 100, f"longest leaderboard line, {len(longest)} characters: {longest!r}\n{text}"
+    headline = [c for c in declared if c.headline]
+    assert {"mask_ssim", "mask_nrmse", "velocity_rms_pct", "wall_s", "time_to_velocity_5pct_wall"} <= \
+        {c.name for c in headline}
+    labels = [label for line in text.splitlines() if line.startswith("  method")
+              for label in re.split(r"\s{2,}", line.strip())[1:]]
+    assert labels == [c.short_label for c in headline if c.scope != "job"] + \
+        [c.short_label for c in headline if c.scope == "job"]  # the headline columns, short labels, times last
+    assert "wall" in labels and "[s]" in text and "[MB]" in text  # wall time; units in a header row
+    for method in default_registry().names("methods"):
+        assert f"  {method}" in text
+    assert "poiseuille (lab imaging)" in text and "failed: hash on turbulent: RuntimeError" in text
+    assert "warning: zsmear on poiseuille: velocity" in text
+    wide = leaderboard_text(table, declared, wide=True)
+    assert all(c.heading in wide for c in declared if c.name in table and table[c.name].notna().any())
+
+
 def test_wide_columns_fold_into_blocks_that_fit():
     many = tuple(Column(f"c{i}", f"column {i}", "µm", "lower", headline=True, short=f"col {i}") for i in range(12))
     table = pd.DataFrame([{"dataset": "d", "method": m, "job_key": m, "instant": 0, "status": "ok", "error": "",
@@ -99,6 +183,26 @@ def test_progress_goes_to_lines_without_escapes_when_stderr_is_not_a_terminal(co
     err = capfd.readouterr().err
     assert "\r" not in err and "\x1b[" not in err
     assert err.splitlines() == ["jobs: 1/2 job", "jobs: 2/2 job"]  # one line per job
+
+
+def test_a_run_and_its_report_write_no_redraws_to_a_log(command_line, capfd, tmp_path, monkeypatch):
+    """``run --report`` with progress on (no --quiet), stderr a file: no carriage return, no escape code."""
+    from bench import cli
+
+    monkeypatch.setattr("bench.report.page.REPORTS_ROOT", None)
+    monkeypatch.setattr("bench.report.figures.png", lambda fig: b"PNG")  # the figures are built, not encoded
+    assert cli.main(["run", "--out", str(tmp_path / "results"), "--data", str(tmp_path / "data"),
+                     "--datasets", "tiny_a", "--methods", "exact,noisy", "--report"]) == 0
+    err = capfd.readouterr().err
+    assert "\r" not in err and "\x1b" not in err and err.splitlines() == ["jobs: 1/2 job", "jobs: 2/2 job"]
+
+
+def test_every_progress_display_goes_through_the_one_policy():
+    """No module but bench/core/progress.py draws tqdm bars itself (they would redraw in a log)."""
+    root = Path(__file__).resolve().parent.parent
+    users = [path.relative_to(root).as_posix() for folder in ("bench", "methods", "datasets", "metrics")
+             for path in sorted((root / folder).rglob("*.py")) if "tqdm" in path.read_text(encoding="utf-8")]
+    assert users == ["bench/core/progress.py"]
 
 
 def test_progress_bars_redraw_only_on_a_terminal(monkeypatch):

@@ -144,11 +144,12 @@ def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...], *, wide:
     if not wide and any(c.unit for c in shown):
         header.append(["", *(f"[{c.unit}]" if c.unit else "" for c in shown)])
     blocks: dict[str, list[list[str]]] = {}
+    best = {(dataset, c.name): board.best(dataset, c) for dataset in board.frame["dataset"].unique() for c in shown}
     for row in board.frame.to_dict("records"):
         flagged = {c.name for c in board.below_floor(row["dataset"], row["method"])}
         cells = [row["method"] + (BASELINE_MARK if row["baseline"] else "")]
         for column in shown:
-            mark = "*" if board.best(row["dataset"], column) == row["method"] else ""
+            mark = "*" if best[row["dataset"], column.name] == row["method"] else ""
             mark += "!" if column.name in flagged else ""
             cells.append(column.text(row[column.name]) + mark)
         blocks.setdefault(row["dataset"], []).append(cells)
