@@ -169,7 +169,7 @@ def test_a_deleted_artifact_is_reported_and_restored_by_running_again(command_li
                      "--out", str(tmp_path / "index.html")]) == 0
     err = capsys.readouterr().err
     (line,) = [line for line in err.splitlines() if line.startswith("warning: ")]
-    assert f"noisy on tiny_a (job {key})" in line and VOLUMES_FILE in line and "run the run's command" in line
+    assert f"noisy on tiny_a (job {key}): {VOLUMES_FILE} missing in " in line and "run the run's command" in line
     assert command_line("--methods", "exact,noisy") == 0  # restored from results/jobs/, nothing computed
     out = capsys.readouterr().out
     assert "0 job(s) computed, 1 reused from earlier runs, 1 already stored" in out
@@ -394,3 +394,23 @@ def test_datasets_list_shows_a_recordings_grid_and_source(recording, capsys):
     (line,) = [line for line in out.splitlines() if line.strip().startswith("rec-")]
     assert "recording, times [0.0, 0.1] s, grid 16" in line and "imported from calibration.csv, t0.tif, t1.tif" in line
     assert "None" not in line and "paper defaults" not in line
+
+
+@pytest.mark.parametrize("artifact", [VOLUMES_FILE, "history.parquet"])
+def test_a_truncated_artifact_is_reported_and_computed_again(command_line, capsys, tmp_path, monkeypatch, artifact):
+    """A damaged artifact (the run folder's file is a hard link of the job cache's: both are damaged) is named
+    by the report, which leaves it out; running again computes the job anew."""
+    monkeypatch.setattr("bench.report.figures.png", lambda fig: b"PNG")
+    assert command_line("--methods", "exact,converging") == 0
+    run_dir = _run_dir(tmp_path / "results")
+    table = pd.read_parquet(run_dir / RESULTS_FILE)
+    key = table.loc[table["method"] == "converging", "job_key"].iloc[0]
+    _truncate(run_dir / "artifacts" / key / artifact)
+    capsys.readouterr()
+    assert cli.main(["report", "latest", "--results", str(tmp_path / "results"),
+                     "--out", str(tmp_path / "index.html")]) == 0
+    (line,) = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert f"converging on tiny_a (job {key}): {artifact} damaged in " in line
+    assert command_line("--methods", "exact,converging") == 0
+    assert "1 job(s) computed, 0 reused from earlier runs, 1 already stored" in capsys.readouterr().out
+    assert StoredRun.open(run_dir).missing_artifacts() == []

@@ -650,7 +650,7 @@ def cli_report(run: str, *, results_root: Path, out: Path | None, progress: bool
     run_dir = find_run(run, results_root)
     path = write_report(run_dir, out, progress=progress)
     for line in StoredRun.open(run_dir).missing_artifacts():
-        print(f"warning: {line}: left out of the report; run the run's command again to restore it from the job "
-              f"cache", file=sys.stderr)
+        print(f"warning: {line}: left out of the report; run the run's command again to restore it (from the job "
+              f"cache, or computed anew)", file=sys.stderr)
     print(f"report: {path} ({path.stat().st_size / 1024:.0f} KiB)")
     return 0

@@ -8,6 +8,7 @@ methods and :func:`read_results` read through :class:`StoredRun` and
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -35,8 +36,11 @@ class StoredJob:
         path = self.folder / VOLUMES_FILE
         if not path.exists():
             return None
-        with np.load(path) as saved:
-            return {name: saved[name] for name in saved.files}
+        try:
+            with np.load(path) as saved:
+                return {name: saved[name] for name in saved.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # damaged: reported by missing_artifacts
+            return None
 
     @property
     def grid(self) -> EvalGrid | None:
@@ -63,9 +67,15 @@ class StoredJob:
         return v[name].astype(np.float32) * float(v[f"{name}_scale"])
 
     def table(self, name: str) -> pd.DataFrame | None:
-        """Artifact table ``name`` (history, profiles, velocity, recovered_velocity), None when absent."""
+        """Artifact table ``name`` (history, profiles, velocity, recovered_velocity), None when absent or
+        damaged (:meth:`StoredRun.missing_artifacts` names it)."""
         path = self.folder / f"{name}.parquet"
-        return pd.read_parquet(path) if path.exists() else None
+        if not path.exists():
+            return None
+        try:
+            return pd.read_parquet(path)
+        except (OSError, ValueError):  # pyarrow's ArrowInvalid is a ValueError
+            return None
 
     @property
     def trace(self) -> str:
@@ -110,7 +120,8 @@ class StoredRun:
         return ResultStore(self.folder).read_columns()
 
     def missing_artifacts(self) -> list[str]:
-        """One line per successful job whose artifacts are incomplete: the job and the files it lacks."""
+        """One line per successful job whose artifacts are incomplete: the job and the files it lacks or holds
+        damaged (:meth:`bench.store.results.ResultStore.missing_artifacts`)."""
         table, store = self.rows(), ResultStore(self.folder)
         if not len(table):
             return []
@@ -119,7 +130,9 @@ class StoredRun:
             missing = store.missing_artifacts(str(key)) if (rows["status"] == "ok").all() else []
             if missing:
                 row = rows.iloc[0]
-                lines.append(f"{row['method']} on {row['dataset']} (job {key}): {', '.join(missing)} missing from "
+                what = ", ".join(name.replace(" (damaged)", " damaged") if name.endswith(" (damaged)")
+                                 else f"{name} missing" for name in missing)
+                lines.append(f"{row['method']} on {row['dataset']} (job {key}): {what} in "
                              f"{store.artifact_dir(str(key))}")
         return lines
 

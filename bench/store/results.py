@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zipfile
 from contextlib import AbstractContextManager
 from datetime import datetime, timezone
 from pathlib import Path
@@ -36,6 +37,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 from skimage.transform import resize
 
 from bench.core.columns import Column, from_dicts
@@ -160,9 +162,12 @@ class ResultStore:
         return None if self.missing_artifacts(job_key) else "ok"
 
     def missing_artifacts(self, job_key: str) -> list[str]:
-        """The artifacts an ok job must have (:data:`REQUIRED_ARTIFACTS`) that its folder lacks."""
+        """What an ok job's artifact folder lacks: each of :data:`REQUIRED_ARTIFACTS` it does not hold, as its
+        name, and each artifact it holds that cannot be read back (truncated, overwritten), as ``name (damaged)``."""
         folder = self.artifact_dir(job_key)
-        return [name for name in REQUIRED_ARTIFACTS if not (folder / name).is_file()]
+        missing = [name for name in REQUIRED_ARTIFACTS if not (folder / name).is_file()]
+        held = sorted(folder.iterdir()) if folder.is_dir() else []
+        return missing + [f"{path.name} (damaged)" for path in held if path.is_file() and not readable(path)]
 
     def write_artifacts(
         self,
@@ -237,7 +242,8 @@ class ResultStore:
         target = self.artifact_dir(job_key)
         shutil.rmtree(target, ignore_errors=True)  # an earlier failed attempt's files (error.txt)
         shutil.copytree(source.artifact_dir(job_key), target, copy_function=_link_or_copy)
-        rows = pd.read_parquet(source.part_path(job_key))
+        path = source.part_path(job_key)
+        rows = read_table(path, "job part", f"delete it (rm {path}) and run the same command again")
         run = pd.DataFrame([dict(run_columns)] * len(rows))
         self.write_part(job_key, pd.concat([run, rows.drop(columns=list(run_columns), errors="ignore")], axis=1))
 
@@ -267,7 +273,8 @@ class ResultStore:
     def read_columns(self) -> tuple[Column, ...]:
         """The declared columns of every stored job (``artifacts/*/columns.json``), each name once."""
         files = sorted(self.artifacts_root.glob(f"*/{COLUMNS_FILE}")) if self.artifacts_root.exists() else []
-        return from_dicts(row for path in files for row in json.loads(path.read_text(encoding="utf-8")))
+        return from_dicts(row for path in files if readable(path)  # a damaged one is reported, not read
+                          for row in json.loads(path.read_text(encoding="utf-8")))
 
     def read(self) -> pd.DataFrame:
         """The run's result table (``results.parquet``; the parts if it is not yet written)."""
@@ -284,6 +291,22 @@ def read_table(path: Path, what: str, repair: str) -> pd.DataFrame:
     except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise BenchError(f"{what} {path} is damaged ({reason}); {repair}") from None
+
+
+def readable(path: Path) -> bool:
+    """Whether an artifact file reads back whole enough to use: a ``.npz`` archive's directory, a ``.parquet``
+    table's footer, a ``.json`` document (a truncated or overwritten file fails; other files pass)."""
+    try:
+        if path.suffix == ".npz":
+            with zipfile.ZipFile(path) as archive:
+                archive.namelist()
+        elif path.suffix == ".parquet":
+            pq.read_metadata(path)
+        elif path.suffix == ".json":
+            json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # ArrowInvalid and JSONDecodeError: ValueError
+        return False
+    return True
 
 
 def job_cache(results_root: str | Path) -> ResultStore:
