@@ -44,7 +44,7 @@ class OSEMParams(HeldOutParams):
     iterations: int = 30
     """Most sweeps over all subsets per instant."""
     subsets: int = 4
-    """Subsets of views (1 … number of views)."""
+    """Subsets of views (≥ 1; with fewer views than subsets, one subset per view)."""
     eval_every: int = 1
     """Hand the volumes to the engine for scoring every this many iterations."""
 
@@ -58,8 +58,7 @@ class _OSEM:
     def __init__(self, projector: ShiftAddProjector, images: np.ndarray, weights: np.ndarray | None,
                  subsets: int) -> None:
         numbers = projector.geometry.view_numbers
-        if subsets > len(numbers):
-            raise ParameterError(f"subsets must be ≤ the {len(numbers)} views, not {subsets}")
+        subsets = min(subsets, len(numbers))  # a view study's 1 or 3 views: one subset per view
         w = np.ones(images.shape, dtype=np.float32) if weights is None else weights
         psf = projector.psf_sigma_px
         self.index = [np.arange(s, len(numbers), subsets) for s in range(subsets)]

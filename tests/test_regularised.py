@@ -350,9 +350,13 @@ def test_bad_parameters_are_refused(name, overrides):
         _method(name, **overrides)
 
 
-def test_more_subsets_than_views_are_refused(noisy):
-    with pytest.raises(ParameterError, match="subsets must be ≤ the 19 views"):
-        _method("osem", subsets=20).reconstruct(noisy[0])
+def test_osem_takes_one_subset_per_view_when_the_views_are_fewer_than_its_subsets(noisy):
+    problem = noisy[0]
+    few = Problem("three views", GEOMETRY.subset([9, 10, 11]), problem.images[:, 8:11], problem.times_s, GRID)
+    assert few.geometry.view_numbers == (9, 10, 11)
+    more = _method("osem", subsets=4, iterations=3, holdout_fraction=0.0).reconstruct(few)
+    three = _method("osem", subsets=3, iterations=3, holdout_fraction=0.0).reconstruct(few)
+    np.testing.assert_array_equal(more.volumes, three.volumes)
 
 
 def test_each_method_declares_quick_and_paper_profiles():
