@@ -7,8 +7,6 @@ quick profile's binning 4 on a 16³ eval grid, or the test plug-ins and fake dat
 
 from __future__ import annotations
 
-import json
-import math
 import shlex
 import shutil
 import textwrap
@@ -31,7 +29,6 @@ from bench.store.recording import import_recording
 from bench.store.reader import StoredRun
 from bench.store.results import RESULTS_FILE, VOLUMES_FILE, ResultStore
 from test_runner import BEAMLETS, GRID, FakeStore, command_line, plugins  # noqa: F401  (fixtures)
-
 
 
 def _real_run(tmp_path: Path, *args: str) -> int:
