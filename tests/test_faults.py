@@ -319,6 +319,9 @@ def test_a_tampered_recording_names_the_import_that_repairs_it(frames, tmp_path,
     command = text.split("rebuild it with: ", 1)[1] if "rebuild it with: " in text else text.split("with: ", 1)[1]
     words = shlex.split(command)
     assert words[:5] == ["python", "-m", "bench", "datasets", "import"]
+    assert cli.main(["datasets", "verify", "--root", str(tmp_path / "data")]) == 1
+    out = capsys.readouterr().out
+    assert f"FAILED        {entry}: " in out and f"with: {command}\n" in out  # the same hint from verify
     assert cli.main(words[3:]) == 0  # the hint, run as it is, imports the same entry again
     assert capsys.readouterr().out == f"imported {entry}\n"
     assert entries.check_entry(entry) is None and loading.load_case(entry, binning=4)[0].n_instants == 2
