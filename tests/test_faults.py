@@ -81,13 +81,17 @@ def recording(frames, tmp_path_factory) -> Path:
 
 # ------------------------------------------------------------------ instants that are not finite
 @pytest.mark.parametrize("times", ["0,nan", "0,inf"])
-def test_instants_that_are_not_finite_are_one_line(tmp_path, capsys, times):
+def test_instants_that_are_not_finite_are_one_line(tmp_path, capsys, times, frames):
     assert _real_run(tmp_path, "--methods", "zsmear", "--datasets", "poiseuille",
                      "--set", f"poiseuille.times_s={times}") == 2
     _one_line(capsys, "instants", "finite")
     assert cli.main(["datasets", "build", "poiseuille", "--out", str(tmp_path / "data"), "--quiet",
                      "--set", f"times_s={times}"]) == 2
     _one_line(capsys, "instants", "finite")
+    assert cli.main(["datasets", "import", "rec", "--images", str(frames / "t0.tif"), str(frames / "t1.tif"),
+                     "--calibration", str(frames / "calibration.csv"), "--times", times, "--grid", "16",
+                     "--out", str(tmp_path / "data")]) == 2
+    _one_line(capsys, "--times", "instants must be finite")
     assert _nothing_in(tmp_path / "results", tmp_path / "data")
 
 

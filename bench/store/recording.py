@@ -148,7 +148,9 @@ def _instants(n_frames: int, dt_s: float | None, times_s: Sequence[float] | None
         times = [float(t) for t in times_s]
         if len(times) != n_frames:
             raise ParameterError(f"{len(times)} instants for {n_frames} frames; give one time per frame")
-        if times[0] != 0.0 or any(b <= a for a, b in zip(times, times[1:])) or not all(map(math.isfinite, times)):
+        if not all(map(math.isfinite, times)):
+            raise ParameterError(f"--times {times}: instants must be finite times in s (no nan or inf)")
+        if times[0] != 0.0 or any(b <= a for a, b in zip(times, times[1:])):
             raise ParameterError(f"instants {times} must start at 0 s and increase strictly")
         if dt_s is not None and not np.allclose(np.diff(times), dt_s, rtol=1e-9, atol=0.0):
             raise ParameterError(f"the instants {times} s are not {dt_s:g} s apart; drop --dt or fix the times")
