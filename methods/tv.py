@@ -8,9 +8,14 @@ held-out pixels). PyProximal's ``PrimalDual`` (Chambolle & Pock 2011) runs
 on K = [R^½A_W; γ·∇] with both blocks of norm ≤ L, L² = max(A_Wᵀ·W·1) (a
 bound on ‖R^½A_W‖² by Schur's test, tight within a few % here), γ = L/√12,
 so τ = μ = 0.99/(√2·L); x₀ is the uniform volume carrying the measured
-intensity. (Scaling x by SIRT's C^½ instead, as :mod:`methods.sirt` does,
-makes γ as small as the least-seen voxel allows, and the TV dual then needs
-hundreds of iterations to reach its bound.)
+intensity. (Scaling x by SIRT's C^½, as :mod:`methods.sirt` does, makes γ
+as small as the least-seen voxel allows, and the TV dual then needs
+hundreds of iterations to reach its bound.) The held-out minimum often
+comes before the TV dual reaches its bound λ/γ, so the returned iterate is
+an early-stopped primal–dual iterate rather than the TV minimiser, and
+weights above the data's need return the same iterate; a primal step 16
+times smaller than the dual's reaches the minimisers within the cap, but
+gave higher truth errors on the test problem and ran to the cap more often.
 
 λ is ``weight`` × the data's own scale s = mean |A_Wᵀ·R·W·b| over the seen
 voxels (the gradient of the fit at x = 0, so the weights are
@@ -54,7 +59,7 @@ class TVParams(HeldOutParams):
 
     iterations: int = 100
     """Most Chambolle–Pock iterations per instant and weight."""
-    weights: str = "0.1,0.3,1,3"
+    weights: str = "0.03,0.1,0.3,1"
     """TV weights to choose from by held-out error, dimensionless (× the data's scale s), comma-separated."""
     eval_every: int = 5
     """Hand the volumes to the engine for scoring every this many iterations."""
@@ -85,13 +90,13 @@ class _TV:
         gradient = pylops.Gradient(projector.shape, edge=False, kind="forward", dtype="float32")
         start = np.where(seen, uniform_level(projector, images), 0).astype(np.float32)
         self.solver = PrimalDual()
-        step = 0.99 / (math.sqrt(2.0) * norm)
+        step = 0.99 / (math.sqrt(2.0) * norm)  # τ·μ·‖K‖² ≤ 0.98
         self.x, self.xhat, self.y = self.solver.setup(
             pyproximal.Box(lower=0),
             pyproximal.VStack([pyproximal.L2(b=data), pyproximal.L21(ndim=3, sigma=lam / gamma)],
                               nn=[data.size, 3 * start.size]),
-            pylops.VStack([fit, np.float32(gamma) * gradient]), x0=start, tau=step, mu=step, theta=THETA,
-            gfirst=False)
+            pylops.VStack([fit, np.float32(gamma) * gradient]), x0=start, tau=step, mu=step,
+            theta=THETA, gfirst=False)
         self._projection = self.op.last_projection  # A·x₀, from the setup's objective
 
     @property

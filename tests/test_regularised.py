@@ -236,20 +236,19 @@ def test_the_returned_iterate_is_the_argmin_of_the_held_out_error(noisy, runs, n
     assert list(history.columns) == ["instant", "iteration", "wall_s", "residual", "heldout_error", "weight"]
     chosen = info["weight"]
     rows = history[history.weight.isna()] if chosen is None else history[history.weight == chosen]
-    first = rows.iteration.min()
+    mean = rows.groupby("iteration").heldout_error.mean()  # one iteration for all instants
+    assert mean.idxmin() - rows.iteration.min() == info["best_iteration"]
+    assert info["best_iteration"] < method.params.iterations  # stopped by the rule, not the cap
+    assert info["heldout_error"] == pytest.approx(mean.min())
     for instant, mask in enumerate(_masks(problem, method.params)):
-        own = rows[rows.instant == instant]
-        best = own.loc[own.heldout_error.idxmin()]
-        assert int(best.iteration) - first == info["best_iteration"][instant]
-        assert info["best_iteration"][instant] < method.params.iterations  # stopped by the rule, not the cap
         # OSEM scores the views of its first subset, the ones its own work projects exactly (osem.py).
         views = np.arange(0, len(GEOMETRY.used_views), method.params.subsets) if name == "osem" else slice(None)
         exact = heldout_error(PROJECTOR.forward(recon.volumes[instant])[views], problem.images[instant][views],
                               mask[views])
-        assert exact == pytest.approx(best.heldout_error, rel=1e-3)
-    assert info["heldout_error"] == pytest.approx(rows.groupby("instant").heldout_error.min().mean())
+        own = rows[(rows.instant == instant) & (rows.iteration == mean.idxmin())]
+        assert exact == pytest.approx(own.heldout_error.item(), rel=1e-3)
     if name == "tv":
-        mean_best = history.groupby(["weight", "instant"]).heldout_error.min().groupby("weight").mean()
+        mean_best = history.groupby(["weight", "iteration"]).heldout_error.mean().groupby("weight").min()
         assert len(info["weights_tried"]) == 4 and chosen == mean_best.idxmin()
     # The monitor's iterations increase; the last iterate handed over is the returned volume.
     iterations = [i for i, _ in recorder.iterates]
@@ -315,17 +314,23 @@ def test_the_time_budget_stops_after_one_iteration(noisy):
 def test_without_held_out_pixels_every_iteration_runs_and_the_last_is_returned(noisy):
     problem, _ = noisy
     recon = _method("cgls", holdout_fraction=0.0, iterations=6).reconstruct(problem)
-    assert recon.iterations == 6 and recon.info["best_iteration"] == [6, 6]
+    assert recon.iterations == 6 and recon.info["best_iteration"] == 6
     assert recon.history.heldout_error.isna().all()
     residual = recon.history[recon.history.instant == 0].residual.to_numpy()
     assert np.all(np.diff(residual) <= 1e-6)  # CGLS's residual falls monotonically
 
 
-def test_osem_with_one_subset_is_rld(noisy):
+def test_osem_with_one_subset_is_ml_em(noisy):
     problem, _ = noisy
     osem = _method("osem", subsets=1, holdout_fraction=0.0, iterations=3).reconstruct(problem)
-    rld = _method("rld", iterations=3).reconstruct(problem)
-    np.testing.assert_allclose(osem.volumes, rld.volumes, rtol=1e-4, atol=1e-6 * rld.volumes.max())
+    for instant, images in enumerate(problem.images):
+        x = np.where(PROJECTOR.ones_adjoint > 0, images.sum() / PROJECTOR.ones_forward.sum(), 0).astype(np.float32)
+        for _ in range(3):  # x ← x·Aᵀ(b / A·x) / Aᵀ·1
+            estimate = PROJECTOR.forward(x)
+            ratio = np.divide(images, estimate, out=np.zeros_like(estimate), where=estimate > 0)
+            x = x * np.divide(PROJECTOR.adjoint(ratio), PROJECTOR.ones_adjoint,
+                              out=np.zeros_like(x), where=PROJECTOR.ones_adjoint > 0)
+        np.testing.assert_allclose(osem.volumes[instant], x, rtol=1e-4, atol=1e-6 * x.max())
 
 
 @pytest.mark.parametrize(

@@ -6,8 +6,10 @@ iterates are resampled to the eval grid for the engine's monitor. Unlike it,
 the iteration count (and any weight, e.g. TV's λ) is chosen from the images
 alone by the held-out-pixel rule of :mod:`bench.recon.holdout`: the solver
 fits the kept pixels, the frame scores its prediction of the held-out ones
-after each iteration, stops an instant once ``patience`` iterations brought
-no improvement and returns its best iterate.
+after each iteration, stops once ``patience`` iterations brought no lower
+held-out error averaged over the instants and returns the iterate with the
+lowest: one iteration for all instants, as ClassicalMethod does, so the
+velocity compares instants reconstructed alike.
 
 A method supplies :meth:`HeldOutMethod.solver`, an object with ``step()``,
 ``volume`` (the current iterate, (nz, ny, nx) float32) and ``projection()``
@@ -17,7 +19,8 @@ whose own work projects only some views exactly, OSEM's, names them in
 list weights to try in :meth:`HeldOutMethod.candidates`; each candidate is
 run in turn (iterations counted across candidates, so the history and
 ``time_budget_s`` cover the whole search), and the candidate whose best
-iterate has the lowest held-out error, averaged over the instants, wins.
+iterate has the lowest mean held-out error wins. ``info["best_iteration"]``
+counts from that candidate's start.
 
 History columns: ``instant``, ``iteration`` (over all candidates; 0 = the
 start of the first), ``wall_s``, ``residual`` (‖b − A·x‖/‖b‖ over all
@@ -73,31 +76,21 @@ class Solver(Protocol):
 
 
 class _Track:
-    """One instant's run of one candidate: its solver, held-out mask, stopping rule and best iterate."""
+    """One instant's run of one candidate: its solver and the images and held-out mask it is scored on."""
 
-    def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None, patience: int) -> None:
+    def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None) -> None:
         views = getattr(solver, "scored_views", None)
         if views is not None:
             images = images[views]
             mask = None if mask is None else mask[views]
         self.solver, self.images, self.mask = solver, images, mask
-        self.stopping = EarlyStopping(patience)
-        self.best: np.ndarray | None = None
         self.norm = math.sqrt(np.square(images, dtype=np.float64).sum())
 
-    def score(self, iteration: int) -> dict[str, float]:
+    def score(self) -> dict[str, float]:
         projection = self.solver.projection()
         error = heldout_error(projection, self.images, self.mask) if self.mask is not None else math.nan
-        if self.mask is None or self.stopping.update(iteration, error):
-            self.best = self.solver.volume.copy()
-        if self.mask is None:
-            self.stopping.best_iteration = iteration
         diff = math.sqrt(np.square(self.images - projection, dtype=np.float64).sum())
         return {"residual": diff / self.norm if self.norm > 0 else diff, "heldout_error": error}
-
-    @property
-    def done(self) -> bool:
-        return self.mask is not None and self.stopping.should_stop
 
 
 class HeldOutMethod(ClassicalMethod):
@@ -132,21 +125,28 @@ class HeldOutMethod(ClassicalMethod):
             return np.stack([resample(v, projector.grid, problem.eval_grid) for v in volumes])
 
         wall_s, iteration, out_of_time = 0.0, 0, False
-        results: list[tuple[float, list[np.ndarray], float | None, list[int | None]]] = []
+        results: list[tuple[float, list[np.ndarray], float | None, int]] = []
         for candidate in candidates:
             tic = time.perf_counter()
             tracks = [_Track(self.solver(projector, b, None if m is None else (~m).astype(np.float32), candidate),
-                             b, m, p.patience) for b, m in zip(images, masks)]
+                             b, m) for b, m in zip(images, masks)]
+            stopping = EarlyStopping(p.patience)
+            best: list[np.ndarray] = []
             local = 0
             while True:
-                scores = [t.score(local) for t in tracks]
+                scores = [t.score() for t in tracks]
+                mean_error = float(np.mean([s["heldout_error"] for s in scores]))
+                if masks[0] is None or stopping.update(local, mean_error):
+                    best = [t.solver.volume.copy() for t in tracks]
+                    stopping.best_iteration = local
                 wall_s += time.perf_counter() - tic
                 weight = math.nan if candidate is None else candidate
                 rows += [{"instant": i, "iteration": iteration, "wall_s": wall_s, **s, "weight": weight}
                          for i, s in enumerate(scores)]
                 # Like ClassicalMethod, at least one iteration: a budget spent on the setup still steps once.
                 out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s and local > 0
-                finished = local == p.iterations or all(t.done for t in tracks) or out_of_time
+                stopped = masks[0] is not None and stopping.should_stop
+                finished = local == p.iterations or stopped or out_of_time
                 if monitor is not None and iteration % p.eval_every == 0 and not finished:
                     current = [t.solver.volume for t in tracks]
                     monitor(iteration, lambda current=current: on_eval_grid(current))
@@ -156,17 +156,15 @@ class HeldOutMethod(ClassicalMethod):
                     break
                 tic = time.perf_counter()
                 for t in tracks:
-                    if not t.done:
-                        t.solver.step()
+                    t.solver.step()
                 local += 1
                 iteration += 1
-            errors = [t.stopping.best_error for t in tracks]
-            results.append((float(np.mean(errors)) if masks[0] is not None else 0.0, [t.best for t in tracks],
-                            candidate, [t.stopping.best_iteration for t in tracks]))
+            results.append((stopping.best_error if masks[0] is not None else 0.0, best, candidate,
+                            stopping.best_iteration))
             iteration += 1
             if out_of_time:
                 break
-        error, volumes, chosen, best_iterations = min(results, key=lambda r: r[0])
+        error, volumes, chosen, best_iteration = min(results, key=lambda r: r[0])
         output = on_eval_grid(volumes)
         if monitor is not None:
             monitor(iteration - 1, output)
@@ -184,7 +182,7 @@ class HeldOutMethod(ClassicalMethod):
                 "psf_sigma_px": projector.psf_sigma_px,
                 "stopped_by_time_budget": out_of_time,
                 "weight": chosen,
-                "best_iteration": best_iterations,
+                "best_iteration": best_iteration,
                 "heldout_error": error,
                 "weights_tried": [c for _, _, c, _ in results],
             },
