@@ -400,21 +400,22 @@ def test_datasets_list_shows_a_recordings_grid_and_source(recording, capsys):
     assert "None" not in line and "paper defaults" not in line
 
 
-@pytest.mark.parametrize("artifact", [VOLUMES_FILE, "history.parquet"])
-def test_a_truncated_artifact_is_reported_and_computed_again(command_line, capsys, tmp_path, monkeypatch, artifact):
+def test_a_truncated_artifact_is_reported_and_computed_again(command_line, capsys, tmp_path, monkeypatch):
     """A damaged artifact (the run folder's file is a hard link of the job cache's: both are damaged) is named
-    by the report, which leaves it out; running again computes the job anew."""
+    by the report, which leaves it out; running again computes its job anew."""
     monkeypatch.setattr("bench.report.figures.png", lambda fig: b"PNG")
-    assert command_line("--methods", "exact,converging") == 0
+    assert command_line("--methods", "exact,noisy,converging") == 0
     run_dir = _run_dir(tmp_path / "results")
-    table = pd.read_parquet(run_dir / RESULTS_FILE)
-    key = table.loc[table["method"] == "converging", "job_key"].iloc[0]
-    _truncate(run_dir / "artifacts" / key / artifact)
+    table = pd.read_parquet(run_dir / RESULTS_FILE).drop_duplicates("method").set_index("method")["job_key"]
+    damaged = {"noisy": VOLUMES_FILE, "converging": "history.parquet"}
+    for method, artifact in damaged.items():
+        _truncate(run_dir / "artifacts" / table[method] / artifact)
     capsys.readouterr()
     assert cli.main(["report", "latest", "--results", str(tmp_path / "results"),
                      "--out", str(tmp_path / "index.html")]) == 0
-    (line,) = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
-    assert f"converging on tiny_a (job {key}): {artifact} damaged in " in line
-    assert command_line("--methods", "exact,converging") == 0
-    assert "1 job(s) computed, 0 reused from earlier runs, 1 already stored" in capsys.readouterr().out
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert len(lines) == 2 and all(any(f"{method} on tiny_a (job {table[method]}): {artifact} damaged in " in line
+                                       for line in lines) for method, artifact in damaged.items())
+    assert command_line("--methods", "exact,noisy,converging") == 0
+    assert "2 job(s) computed, 0 reused from earlier runs, 1 already stored" in capsys.readouterr().out
     assert StoredRun.open(run_dir).missing_artifacts() == []
