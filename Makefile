@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test clean
+.PHONY: install demo test test-slow clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -13,18 +13,28 @@ $(BIN)/python:
 # Installed once per change of pyproject.toml: a repeated `make demo` starts at once.
 $(STAMP): pyproject.toml | $(BIN)/python
 	@# The CPU build of torch first: an unpinned torch would pull a multi-GB CUDA build.
-	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install "torch==2.13.0"
-	$(BIN)/pip install -e ".[test,ray]"
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install -q "torch==2.13.0"
+	$(BIN)/pip install -q -e .
 	touch $(STAMP)
+
+# The test tools on top (pytest, asv, hypothesis); Ray, the optional cluster executor, is installed by CI.
+$(STAMP)-test: $(STAMP)
+	$(BIN)/pip install -q -e ".[test]"
+	touch $(STAMP)-test
 
 install: $(STAMP)
 
-# Every method on both quick datasets (64³ grids, binning 4): about 3 minutes on 2 cores, datasets included.
+# Every method on the quick Poiseuille dataset (64³ grid, binning 4) and its report: benchmarks/newcomer.sh
+# times it on a fresh clone (README, "Quick start").
 demo: install
-	$(BIN)/python -m bench run --profile quick --datasets poiseuille,turbulent --report
+	$(BIN)/python -m bench run --profile quick --datasets poiseuille --report
 
-test: install
-	$(BIN)/python -m pytest -q
+# The suite without the `slow` end-to-end cases; `make test-slow` runs those (CI runs both).
+test: $(STAMP)-test
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-slow: $(STAMP)-test
+	$(BIN)/python -m pytest -q -m slow
 
 clean:
 	rm -rf results reports .pytest_cache

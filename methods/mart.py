@@ -34,8 +34,8 @@ _EPS_OF_PEAK = 1e-6
 class MARTParams(ClassicalParams):
     """MART settings; μ = 1 and a handful of sweeps as in Elsinga et al. (2006)."""
 
-    iterations: int = 10
-    """Sweeps over all views per instant."""
+    iterations: int = 20
+    """Most sweeps over all views per instant (the held-out pixels stop it earlier)."""
     relaxation: float = 1.0
     """MART exponent μ, in (0, 1]."""
     eval_every: int = 1
@@ -50,13 +50,15 @@ class MART(ClassicalMethod):
     Params = MARTParams
     profiles = {"quick": {"iterations": 5}, "paper": {}}
 
-    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
-        touched = projector.adjoint((images <= 0).astype(np.float32)) > 0
+    def start(self, projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None
+              ) -> tuple[np.ndarray, dict]:
+        dark = (images <= 0) if keep is None else (images <= 0) & (keep > 0)  # a held-out pixel says nothing
+        touched = projector.adjoint(dark.astype(np.float32)) > 0
         seen = projector.ones_adjoint > 0
-        volume = np.where(seen & ~touched, uniform_level(projector, images), 0).astype(np.float32)
-        peak = float(images.max())
+        volume = np.where(seen & ~touched, uniform_level(projector, images, keep), 0).astype(np.float32)
+        peak = float((images if keep is None else images * keep).max())
         eps = np.float32(_EPS_OF_PEAK * peak if peak > 0 else 1.0)
-        return volume, {"eps": eps, "buffer": np.empty(projector.shape, dtype=np.float32)}
+        return volume, {"eps": eps, "buffer": np.empty(projector.shape, dtype=np.float32), "keep": keep}
 
     def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: dict) -> np.ndarray:
         eps, buffer = state["eps"], state["buffer"]
@@ -64,6 +66,8 @@ class MART(ClassicalMethod):
         for n in range(projector.n_views):
             # μ·A_nᵀ(·) = A_nᵀ(μ·): the exponent is scaled on the image, not on the volume (one pass less).
             log_ratio = mu * np.log((images[n] + eps) / (projector.forward_view(volume, n) + eps))
+            if state["keep"] is not None:
+                log_ratio *= state["keep"][n]  # a held-out pixel's ratio counts as 1
             projector.adjoint_view(log_ratio, n, out=buffer)
             # torch's exp is SIMD-vectorised and multi-threaded (numpy's runs on one core, numba's calls
             # libm per element): the update takes half the time of numpy's at paper size on 2 cores.

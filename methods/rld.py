@@ -78,15 +78,19 @@ class RLD(ClassicalMethod):
         return ShiftAddProjector(problem.geometry, fixed.shape[0], bounds_um=problem.eval_grid.bounds_um,
                                  psf_sigma_px=sigma)
 
-    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
-        sensitivity = projector.ones_adjoint
-        volume = np.where(sensitivity > 0, uniform_level(projector, images), 0).astype(np.float32)
+    def start(self, projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None
+              ) -> tuple[np.ndarray, dict]:
+        volume = np.where(projector.ones_adjoint > 0, uniform_level(projector, images, keep), 0).astype(np.float32)
+        # Held-out pixels leave the likelihood: ratio 0 there, sensitivity Aᵀ·keep.
+        sensitivity = projector.ones_adjoint if keep is None else projector.adjoint(keep)
         buffer = np.empty(projector.shape, dtype=np.float32)
-        return volume, {"inv_sensitivity": reciprocal(sensitivity), "buffer": buffer}
+        return volume, {"inv_sensitivity": reciprocal(sensitivity), "buffer": buffer, "keep": keep}
 
     def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: dict) -> np.ndarray:
         estimate = projector.forward(volume)
         ratio = np.divide(images, estimate, out=np.zeros_like(estimate), where=estimate > 0)
+        if state["keep"] is not None:
+            ratio *= state["keep"]
         back = projector.adjoint(ratio, out=state["buffer"])
         lam = np.float32(self.params.relaxation)
         multiplicative_update(volume.reshape(-1), back.reshape(-1), state["inv_sensitivity"].reshape(-1), lam)

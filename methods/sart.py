@@ -4,7 +4,8 @@ Per view block n (Andersen & Kak 1984)::
 
     x ← max(0, x + λ · A_nᵀ((b_n − A_n x) / A_n·1) / A_nᵀ·1)
 
-Pixels that see no voxel (A_n·1 = 0) and voxels the view does not see
+Pixels that see no voxel (A_n·1 = 0), pixels held out to choose the
+iteration (:mod:`bench.recon.classical`) and voxels the view does not see
 (A_nᵀ·1 = 0) are left out. The per-view sensitivity A_nᵀ·1 is separable in
 every slice (:meth:`ShiftAddProjector.view_sensitivity`), so it costs no
 volume per view, and each view's step is fused with its back-projection
@@ -32,8 +33,8 @@ from bench.recon.projector import ShiftAddProjector
 class SARTParams(ClassicalParams):
     """SART settings; λ ∈ (0, 2) converges, λ = 1 with a few tens of sweeps is common."""
 
-    iterations: int = 20
-    """Sweeps over all views per instant."""
+    iterations: int = 40
+    """Most sweeps over all views per instant (the held-out pixels stop it earlier)."""
     relaxation: float = 1.0
     """SART step λ, in (0, 2)."""
     eval_every: int = 2
@@ -46,11 +47,14 @@ class SART(ClassicalMethod):
     Params = SARTParams
     profiles = {"quick": {"iterations": 8}, "paper": {}}
 
-    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, dict]:
+    def start(self, projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None
+              ) -> tuple[np.ndarray, dict]:
         seen = projector.ones_adjoint > 0
-        volume = np.where(seen, uniform_level(projector, images), 0).astype(np.float32)
+        volume = np.where(seen, uniform_level(projector, images, keep), 0).astype(np.float32)
+        # A held-out pixel's residual is weighted 0 (its ray weight 1/(A_n·1) times keep).
         state = {
-            "inv_ray_weight": [reciprocal(projector.view_ones_forward(n)) for n in range(projector.n_views)],
+            "inv_ray_weight": [reciprocal(projector.view_ones_forward(n)) * (1 if keep is None else keep[n])
+                               for n in range(projector.n_views)],
             "inv_sensitivity": [tuple(reciprocal(f) for f in projector.view_sensitivity(n))
                                 for n in range(projector.n_views)],
         }

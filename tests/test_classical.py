@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from bench.recon.classical import ClassicalParams, resample, uniform_level
+from bench.recon.holdout import holdout_mask
 from bench.core.errors import DatasetError, ParameterError
 from bench.core.geometry import FIMicGeometry
 from bench.core.problem import EvalGrid, Problem
@@ -55,8 +56,9 @@ class Recorder:
 
 
 def _method(name: str, **overrides):
+    """The quick method on the phantom's grid; every pixel fitted unless ``holdout_fraction`` says otherwise."""
     cls = default_registry().get("methods", name)
-    return cls(cls.make_params("quick", {"nz": NZ, **overrides}))
+    return cls(cls.make_params("quick", {"nz": NZ, "holdout_fraction": 0.0, **overrides}))
 
 
 def _nrmse(volume: np.ndarray, truth: np.ndarray) -> float:
@@ -109,7 +111,8 @@ def test_residual_decreases_monotonically_on_consistent_data(results, name):
 def test_history_is_tidy(results):
     for name, reconstruction in results.items():
         history = reconstruction.history
-        assert list(history.columns) == ["instant", "iteration", "wall_s", "residual"]
+        assert list(history.columns) == ["instant", "iteration", "wall_s", "residual", "heldout_error"]
+        assert history.heldout_error.isna().all()  # no pixel held out
         assert history.iteration.tolist() == list(range(13))
         assert np.all(np.diff(history.wall_s) >= 0)
         assert reconstruction.iterations == 12
@@ -169,7 +172,7 @@ def test_time_budget_stops_early(problem):
 def test_mart_start_zeroes_voxels_behind_dark_pixels(problem):
     prob, projector, phantoms = problem
     mart = _method("mart")
-    start, _ = mart.start(projector, prob.images[0])
+    start, _ = mart.start(projector, prob.images[0], None)
     dark = projector.adjoint((prob.images[0] <= 0).astype(np.float32)) > 0
     assert np.all(start[dark] == 0) and np.all(start[~dark & (projector.ones_adjoint > 0)] > 0)
     assert np.all(phantoms[0][dark] == 0)  # MLOS removes only voxels that must be empty
@@ -230,3 +233,39 @@ def test_resample_is_exact_for_a_linear_field():
                                   field(source.points_um()).astype(np.float32))
     far = EvalGrid(shape=(2, 2, 2), bounds_um=((500.0, 600.0), (500.0, 600.0), (500.0, 600.0)))
     assert np.all(resample(field(source.points_um()), source, far) == 0)
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_held_out_pixels_do_not_enter_the_fit(problem, name):
+    """Whatever a held-out pixel holds, the iterates are the same: only the kept pixels are fitted."""
+    prob, projector, _ = problem
+    images = prob.images[0]
+    keep = (~holdout_mask(images, 0.1, seed=1)).astype(np.float32)
+    spoilt = np.where(keep > 0, images, 10 * images.max()).astype(np.float32)
+    method = _method(name)
+    runs = []
+    for b in (images, spoilt):
+        volume, state = method.start(projector, b, keep)
+        for _ in range(3):
+            volume = method.iterate(projector, volume, b, state)
+        runs.append(volume)
+    np.testing.assert_allclose(runs[0], runs[1], rtol=1e-5, atol=1e-6 * float(runs[0].max()))
+
+
+@pytest.mark.parametrize("name", ["sart", "rld"])
+def test_the_held_out_pixels_choose_the_returned_iterate_and_stop_the_run(problem, name):
+    """On noisy images the held-out error turns up (the fit follows the noise); the method stops `patience`
+    iterations after its minimum and returns that iterate, scored by the monitor at its own iteration."""
+    prob, _, _ = _problem(shifts_um=(0.0, 40.0))
+    rng = np.random.default_rng(5)
+    noisy = np.clip(prob.images + rng.normal(0, 0.1 * prob.images.max(), prob.images.shape), 0, None)
+    noisy_problem = Problem("noisy", GEOMETRY, noisy.astype(np.float32), prob.times_s, EVAL_GRID)
+    recorder = Recorder()
+    recon = _method(name, iterations=200, holdout_fraction=0.07, patience=3, eval_every=50).reconstruct(
+        noisy_problem, monitor=recorder)
+    mean_error = recon.history.groupby("iteration").heldout_error.mean()
+    best = int(mean_error.idxmin())
+    assert recon.info["best_iteration"] == best and recon.info["stopped_by_heldout_pixels"]
+    assert recon.iterations == best + 3 < 200
+    scored = dict(recorder.iterates)
+    np.testing.assert_array_equal(scored[best], recon.volumes)

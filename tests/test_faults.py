@@ -419,3 +419,10 @@ def test_a_truncated_artifact_is_reported_and_computed_again(command_line, capsy
     assert command_line("--methods", "exact,noisy,converging") == 0
     assert "2 job(s) computed, 0 reused from earlier runs, 1 already stored" in capsys.readouterr().out
     assert StoredRun.open(run_dir).missing_artifacts() == []
+
+
+@pytest.mark.parametrize("setting", ["poiseuille.u_max_um_s=nan", "poiseuille.rk4_step_s=inf",
+                                     "poiseuille.photons_peak=inf"])
+def test_a_parameter_that_is_not_finite_is_one_line(tmp_path, capsys, setting):
+    assert _real_run(tmp_path, "--methods", "zsmear", "--datasets", "poiseuille", "--set", setting) == 2
+    _one_line(capsys, setting.split(".")[1].split("=")[0], "finite")

@@ -89,6 +89,7 @@ def _depth_projector(nz: int = 12) -> ShiftAddProjector:
     return ShiftAddProjector(geometry, nz, psf_sigma_px=psf_sigma_px(OPTICS.to_meta(), geometry, grid.axis_um("z")))
 
 
+@pytest.mark.slow
 def test_depth_dependent_psf_projector_is_a_linear_operator_with_its_adjoint():
     projector = _depth_projector()
     assert len(projector._bands) > 2

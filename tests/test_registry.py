@@ -148,6 +148,7 @@ def test_no_plugin_file_caches_numba_kernels():
                     raise AssertionError(f"{path}: a numba kernel with cache=True (move it into bench/)")
 
 
+@pytest.mark.slow
 def test_a_direct_import_of_a_plugin_file_does_not_break_the_registry(tmp_path):
     """The trap: `import methods.rld` in a script, then a `bench` run loading rld through the registry."""
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}

@@ -57,6 +57,7 @@ def test_slab_quadrature_converges_with_the_slab_thickness(moved, order):
     assert errors[2] < 1e-5 * reference.max()  # the default 10 µm slabs
 
 
+@pytest.mark.slow
 def test_cross_section_lattice_keeps_the_profile():
     """Splitting the Gaussian cross-section into a lattice of smaller pieces changes the image by < 10⁻⁴."""
     beamlets, transport = _poiseuille_t1()

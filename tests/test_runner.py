@@ -602,6 +602,7 @@ print(len(outcome.computed), len(outcome.reused), len(outcome.table), set(outcom
 """
 
 
+@pytest.mark.slow
 def test_two_runs_at_once_compute_each_job_once(plugins, tmp_path):
     folder = Path(inspect.getsourcefile(plugins.get("methods", "slow"))).parent.parent
     script = tmp_path / "one_run.py"

@@ -164,6 +164,7 @@ def test_local_sweep_runs_resumes_and_prints_the_table(tmp_path, capsys, monkeyp
     assert calls == [] and "0 job(s) computed, 0 reused from earlier runs, 4 already stored" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_recomputes_nothing_stored(tmp_path, monkeypatch):
     path = _study(tmp_path)
     real = jobs.store_job
@@ -196,6 +197,7 @@ def local_sweep(tmp_path_factory) -> tuple[Path, pd.DataFrame]:
     return tmp_path / "data", _rows(tmp_path)[ROW_COLUMNS]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("executor", ["local", "ray"])
 def test_a_pool_or_ray_gives_the_same_rows_as_one_process(local_sweep, tmp_path, executor):
     if executor == "ray":
@@ -205,6 +207,7 @@ def test_a_pool_or_ray_gives_the_same_rows_as_one_process(local_sweep, tmp_path,
     pd.testing.assert_frame_equal(local, _rows(tmp_path)[ROW_COLUMNS], check_exact=False, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_unreachable_ray_address_is_a_clear_error(tmp_path, capsys):
     pytest.importorskip("ray", reason="Ray is an optional extra: pip install '.[ray]'")
     path = _study(tmp_path)

@@ -76,6 +76,7 @@ def _fit_error(volume: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean((gain * volume - truth) ** 2)))
 
 
+@pytest.mark.slow
 def test_hash_training_cuts_loss_and_beats_a_constant(case, methods):
     problem, truth = case
     # A constant learning rate: the field uses the time input to tell the instants apart after about
@@ -110,6 +111,7 @@ def test_hash_training_cuts_loss_and_beats_a_constant(case, methods):
     assert centroid[1] - centroid[0] == pytest.approx(SHIFT_UM, abs=15)
 
 
+@pytest.mark.slow
 def test_resume_continues_the_same_loss_curve(problem, methods, tmp_path):
     cls = methods["hash"]
     params = cls.make_params("paper", {**TINY, "iterations": 40, "eval_every": 10})

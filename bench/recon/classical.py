@@ -9,11 +9,22 @@ grid (docs/architecture.md §4). A method only says how it starts
 (:meth:`ClassicalMethod.start`) and how one iteration, a sweep over all views,
 updates the volume (:meth:`ClassicalMethod.iterate`).
 
+The iteration count is chosen from the images alone (:mod:`bench.recon.holdout`):
+a random ``holdout_fraction`` of every view's pixels is left out of the fit
+(``keep`` = 0 there, which :meth:`ClassicalMethod.start` hands to the
+method), the iterate's prediction of them is scored after every iteration,
+and the method stops once ``patience`` iterations brought no lower mean
+held-out error over the instants; it returns the iterate with the lowest
+(one iteration for all instants, so the returned stack is an iterate, and
+the velocity compares instants at the same iteration). ``iterations`` is
+the most it runs; ``holdout_fraction = 0`` fits every pixel and runs them all.
+
 History columns (the method's own diagnostics): ``instant``, ``iteration``
 (0 = the start volume), ``wall_s`` (solver time of all instants so far),
-``residual`` = ‖b − A·x‖ / ‖b‖ over all views. Every ``eval_every``
-iterations and at the last one, the resampled stack goes to the engine's
-monitor, which scores it.
+``residual`` = ‖b − A·x‖ / ‖b‖ over all views, ``heldout_error`` (NaN
+without held-out pixels). Every ``eval_every`` iterations, at the last one
+and at the returned one, the resampled stack goes to the engine's monitor,
+which scores it.
 
 The projector sums voxels without a Δz factor, so a reconstructed voxel
 holds intensity per slice: the scale of the volume depends on ``nz`` (metrics
@@ -36,6 +47,7 @@ from bench.core.errors import DatasetError, ParameterError
 from bench.core.geometry import FIMicGeometry
 from bench.core.plugins import Method, MonitorCallback
 from bench.core.problem import DEFAULT_BOUNDS_UM, EvalGrid, Problem, Reconstruction
+from bench.recon.holdout import EarlyStopping, heldout_error, holdout_mask
 from bench.recon.projector import ShiftAddProjector
 
 
@@ -58,6 +70,13 @@ class ClassicalParams:
     """Reconstruction slices along z (None: isotropic voxels, z pitch ≈ lateral pitch)."""
     eval_every: int = 1
     """Hand the volumes to the engine's monitor for scoring every this many iterations."""
+    holdout_fraction: float = 0.07
+    """Fraction of every view's pixels held out of the fit to choose the iteration (0: fit all pixels and run
+    every iteration), module :mod:`bench.recon.holdout`."""
+    holdout_seed: int = 0
+    """Seed of the held-out pixels."""
+    patience: int = 5
+    """Iterations without a lower held-out error before the method stops."""
 
     # Upper bound of ``relaxation`` and whether it is allowed itself.
     relaxation_bound: ClassVar[tuple[float, bool]] = (2.0, False)
@@ -76,6 +95,10 @@ class ClassicalParams:
             raise ParameterError(f"nz must be ≥ 1 slices or None (isotropic), not {self.nz}")
         if self.eval_every < 1:
             raise ParameterError(f"eval_every must be ≥ 1 iterations, not {self.eval_every}")
+        if not (math.isfinite(self.holdout_fraction) and 0 <= self.holdout_fraction < 0.5):
+            raise ParameterError(f"holdout_fraction must lie in [0, 0.5), not {self.holdout_fraction}")
+        if self.patience < 1:
+            raise ParameterError(f"patience must be ≥ 1 iterations, not {self.patience}")
 
 
 def isotropic_nz(geometry: FIMicGeometry, bounds_um=DEFAULT_BOUNDS_UM) -> int:
@@ -100,19 +123,22 @@ def resample(volume: np.ndarray, source: EvalGrid, target: EvalGrid) -> np.ndarr
     )
 
 
-def projection_residual(projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray) -> float:
-    """‖b − A·x‖ / ‖b‖ over all views (0 when both vanish)."""
+def _relative_residual(projection: np.ndarray, images: np.ndarray) -> float:
+    """‖b − p‖ / ‖b‖ of a projection p (0 when both vanish)."""
     b = images.astype(np.float64)
     # Sums of squares, not np.linalg.norm: BLAS threads fight numba's on few cores.
-    diff = math.sqrt(np.square(b - projector.forward(volume)).sum())
+    diff = math.sqrt(np.square(b - projection).sum())
     norm = math.sqrt(np.square(b).sum())
     return diff / norm if norm > 0 else diff
 
 
-def uniform_level(projector: ShiftAddProjector, images: np.ndarray) -> float:
-    """Constant voxel value whose projections carry the measured total intensity, Σb / Σ(A·1)."""
-    seen = float(projector.ones_forward.sum(dtype=np.float64))
-    return float(images.sum(dtype=np.float64)) / seen if seen > 0 else 0.0
+def uniform_level(projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None = None) -> float:
+    """Constant voxel value whose projections carry the measured total intensity, Σb / Σ(A·1), over the pixels
+    where ``keep`` is 1 (None: every pixel)."""
+    rays = projector.ones_forward if keep is None else projector.ones_forward * keep
+    measured = images if keep is None else images * keep
+    seen = float(rays.sum(dtype=np.float64))
+    return float(measured.sum(dtype=np.float64)) / seen if seen > 0 else 0.0
 
 
 @njit(parallel=True, fastmath=False, cache=True)
@@ -150,8 +176,10 @@ class ClassicalMethod(Method):
             problem.geometry, nz, bounds_um=bounds, psf_sigma_px=self.psf_sigma_px
         )
 
-    def start(self, projector: ShiftAddProjector, images: np.ndarray) -> tuple[np.ndarray, Any]:
-        """Start volume (nz, ny, nx) float32 and the state ``iterate`` reuses."""
+    def start(self, projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None
+              ) -> tuple[np.ndarray, Any]:
+        """Start volume (nz, ny, nx) float32 and the state ``iterate`` reuses; the fit uses the pixels where
+        ``keep`` (views, h, w) float32 is 1 and ignores those where it is 0 (None: every pixel)."""
         raise NotImplementedError
 
     def iterate(self, projector: ShiftAddProjector, volume: np.ndarray, images: np.ndarray, state: Any) -> np.ndarray:
@@ -169,47 +197,73 @@ class ClassicalMethod(Method):
                 f"{projector.image_shape}: bin the EIs as geometry.binning = {problem.geometry.binning} says"
             )
         images = [np.ascontiguousarray(problem.images[i], dtype=np.float32) for i in range(problem.n_instants)]
+        masks = [holdout_mask(b, p.holdout_fraction, p.holdout_seed + i) if p.holdout_fraction > 0 else None
+                 for i, b in enumerate(images)]
+        stopping = EarlyStopping(p.patience)
         rows: list[dict[str, float]] = []
+        scored: set[int] = set()
+        best: list[np.ndarray] = []
 
         def on_eval_grid(volumes: list[np.ndarray]) -> np.ndarray:
             return np.stack([resample(v, projector.grid, problem.eval_grid) for v in volumes])
 
-        def record(iteration: int, volumes: list[np.ndarray], wall_s: float, last: bool) -> None:
-            for instant, volume in enumerate(volumes):
-                rows.append({"instant": instant, "iteration": iteration, "wall_s": wall_s,
-                             "residual": projection_residual(projector, volume, images[instant])})
-            if monitor is not None and (iteration % p.eval_every == 0 or last):
+        def report(iteration: int, volumes: list[np.ndarray]) -> None:
+            if monitor is not None:
+                scored.add(iteration)
                 monitor(iteration, lambda: on_eval_grid(volumes))
 
+        def record(iteration: int, volumes: list[np.ndarray], wall_s: float) -> None:
+            """History rows; the held-out error of the mean over instants picks the best iterate."""
+            errors = []
+            for instant, (volume, b, mask) in enumerate(zip(volumes, images, masks)):
+                projection = projector.forward(volume)
+                errors.append(heldout_error(projection, b, mask) if mask is not None else math.nan)
+                rows.append({"instant": instant, "iteration": iteration, "wall_s": wall_s,
+                             "residual": _relative_residual(projection, b), "heldout_error": errors[-1]})
+            if masks[0] is None or stopping.update(iteration, float(np.mean(errors))):
+                best[:] = [v.copy() for v in volumes]
+                stopping.best_iteration = iteration
+
         tic = time.perf_counter()
-        started = [self.start(projector, b) for b in images]
+        keeps = [None if m is None else (~m).astype(np.float32) for m in masks]
+        started = [self.start(projector, b, k) for b, k in zip(images, keeps)]
         volumes, states = [v for v, _ in started], [s for _, s in started]
         wall_s = time.perf_counter() - tic
-        record(0, volumes, wall_s, last=False)
-        iteration = 0
+        record(0, volumes, wall_s)
+        report(0, volumes)
+        iteration, out_of_time = 0, False
         while iteration < p.iterations:
             tic = time.perf_counter()
             volumes = [self.iterate(projector, v, b, s) for v, b, s in zip(volumes, images, states)]
             wall_s += time.perf_counter() - tic
             iteration += 1
             out_of_time = p.time_budget_s is not None and wall_s >= p.time_budget_s
-            last = iteration == p.iterations or out_of_time
-            record(iteration, volumes, wall_s, last)
+            record(iteration, volumes, wall_s)
+            stopped = masks[0] is not None and stopping.should_stop
+            last = iteration == p.iterations or out_of_time or stopped
+            if iteration % p.eval_every == 0 or last:
+                report(iteration, volumes)
             if progress is not None:
                 progress(iteration, p.iterations)
             if last:
                 break
         if progress is not None and iteration < p.iterations:
             progress(p.iterations, p.iterations)
+        chosen = stopping.best_iteration
+        if chosen not in scored:  # the returned iterate, scored at its own iteration
+            report(chosen, best)
         return Reconstruction(
-            volumes=on_eval_grid(volumes),
-            history=pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual"]),
+            volumes=on_eval_grid(best),
+            history=pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual", "heldout_error"]),
             iterations=iteration,
             device="cpu",
             info={
                 "recon_shape": list(projector.shape),
                 "recon_spacing_um": list(projector.grid.spacing_um),
                 "psf_sigma_px": projector.psf_sigma_px,
-                "stopped_by_time_budget": iteration < p.iterations,
+                "stopped_by_time_budget": out_of_time,
+                "stopped_by_heldout_pixels": iteration < p.iterations and not out_of_time,
+                "best_iteration": chosen,
+                "heldout_error": stopping.best_error if masks[0] is not None else math.nan,
             },
         )

@@ -45,6 +45,7 @@ from bench.scoring.recovered_velocity import recovered_velocity
 from bench.core.resources import ResourceMeter, git_commit, machine
 from bench.run.sealed import run_sealed
 from bench.store.results import ResultStore, now_iso
+from bench.scoring.oracle import COLUMNS as ORACLE, oracle
 from bench.scoring.time_to_quality import COLUMNS as TIME_TO_QUALITY, time_to_quality
 from bench.core.truth import Truth
 
@@ -161,11 +162,13 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
         "baseline": bool(getattr(job.method.cls, "baseline", False)),
         "metric_warnings": "\n".join(evaluator.warnings),
         **({c.name: float("nan") for c in TIME_TO_QUALITY} if not ok else time_to_quality(tables["history"])),
+        **({c.name: float("nan") for c in ORACLE} if not ok
+           else oracle(tables["history"], monitor.returned_iteration)),
         "git_commit": git_commit(),
         "machine": machine(device),
         "timestamp": now_iso(),
     }
-    declared = [c.to_dict() for c in (*evaluator.columns, *TIME_TO_QUALITY)]
+    declared = [c.to_dict() for c in (*evaluator.columns, *TIME_TO_QUALITY, *ORACLE)]
     return JobResult(columns, values, recon if ok else None, trace, tables, declared)
 
 

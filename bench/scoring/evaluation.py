@@ -236,7 +236,8 @@ class Monitor:
         self.scoring_wall_s = 0.0
         self.scoring_cpu_s = 0.0
         self._start = (time.perf_counter(), time.process_time())
-        self._last: tuple[str, Scores] | None = None
+        self._scored: dict[str, tuple[int, Scores]] = {}  # digest of every scored stack: its iteration, scores
+        self.returned_iteration: int | None = None
 
     def elapsed(self) -> tuple[float, float]:
         """Wall and CPU seconds of the method since the start, scoring excluded."""
@@ -259,15 +260,19 @@ class Monitor:
         for instant, values in enumerate(scores.per_instant):
             self.rows.append({"iteration": iteration, "instant": instant, "wall_s": wall_s, "cpu_s": cpu_s,
                               **values})
-        self._last = (_digest(stack), scores)
+        self._scored[_digest(stack)] = (iteration, scores)
         return scores
 
     def final(self, iteration: int, volumes: np.ndarray) -> Scores:
-        """Scores of the returned volumes: those of the last iterate when it is the same stack, else new ones
-        (then also appended to the history at ``iteration``)."""
-        if self._last is not None and self._last[0] == _digest(volumes):
-            return self._last[1]
+        """Scores of the returned volumes: those of a scored iterate when it is the same stack (a method that
+        returns its best iterate), else new ones (then also appended to the history at ``iteration``).
+        :attr:`returned_iteration` says which iterate of the history was returned."""
+        found = self._scored.get(_digest(volumes))
+        if found is not None:
+            self.returned_iteration = found[0]
+            return found[1]
         wall_s, cpu_s = self.elapsed()
+        self.returned_iteration = int(iteration)
         return self._record(int(iteration), wall_s, cpu_s, volumes)
 
     def history(self, diagnostics: pd.DataFrame | None) -> pd.DataFrame:

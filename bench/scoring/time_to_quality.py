@@ -18,6 +18,7 @@ import math
 import pandas as pd
 
 from bench.core.columns import Column
+from bench.scoring.oracle import worst_by_iteration
 
 # (result column, threshold, column-name stem, label, short label): "at most threshold" is reached.
 TARGETS = (
@@ -39,11 +40,9 @@ def time_to_quality(history: pd.DataFrame) -> dict[str, float]:
     out: dict[str, float] = {}
     for column, threshold, stem, _, _ in TARGETS:
         reached = math.nan, math.nan
-        scored = history.dropna(subset=[column]) if column in history else history.iloc[:0]
-        if len(scored) and {"wall_s", "cpu_s"} <= set(history):
+        worst = worst_by_iteration(history, column)
+        if len(worst) and {"wall_s", "cpu_s"} <= set(worst):
             reached = math.inf, math.inf
-            worst = scored.groupby("iteration").agg(value=(column, "max"), wall_s=("wall_s", "max"),
-                                                    cpu_s=("cpu_s", "max")).sort_index()
             hit = worst[worst["value"] <= threshold]
             if len(hit):
                 reached = float(hit["wall_s"].iloc[0]), float(hit["cpu_s"].iloc[0])

@@ -39,8 +39,8 @@ class Flow(Protocol):
 
 def rk4_steps(duration_s: float, max_step_s: float) -> int:
     """Number of equal RK4 steps no longer than ``max_step_s`` covering ``|duration_s|``."""
-    if not max_step_s > 0:
-        raise ParameterError(f"the RK4 step must be > 0 s, not {max_step_s}")
+    if not (math.isfinite(max_step_s) and max_step_s > 0):
+        raise ParameterError(f"the RK4 step must be a finite time > 0 s, not {max_step_s}")
     return max(1, math.ceil(abs(duration_s) / max_step_s - 1e-9))
 
 

@@ -24,7 +24,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -99,15 +99,16 @@ class SynthesisParams:
     cross_nodes: int = 1  # exact renderer: 1, or 7-15 lattice pieces per axis of the cross-section
 
     def __post_init__(self) -> None:
+        times = getattr(self, "times_s", None)  # declared by the plug-ins with a flow
+        if times is not None:
+            check_instants(tuple(times))
+        _check_finite(self)
         if self.batch_points < 1 or self.max_points < self.batch_points:
             raise ParameterError(f"need 1 ≤ batch_points ≤ max_points (got {self.batch_points}, {self.max_points})")
         if not 0 < self.tolerance < 1:
             raise ParameterError(f"tolerance must lie in (0, 1), not {self.tolerance}")
         if self.grid < 4 or self.map_stride < 1:
             raise ParameterError("need grid ≥ 4 and map_stride ≥ 1")
-        times = getattr(self, "times_s", None)  # declared by the plug-ins with a flow
-        if times is not None:
-            check_instants(tuple(times))
         check_grid_memory(self.grid, len(times) if times is not None else 1, "grid")
         apply_preset(self)
         beamlets = self.beamlet_array()
@@ -448,6 +449,15 @@ def plot_convergence(table: pd.DataFrame, tolerance: float, path: Path, *, times
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _check_finite(params: Any) -> None:
+    """A :class:`ParameterError` naming the first float field (or tuple entry) that is NaN or infinite."""
+    for name in params.__dataclass_fields__:
+        value = getattr(params, name)
+        values = value if isinstance(value, tuple) else (value,)
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise ParameterError(f"{name} must be a finite number, not {value}")
 
 
 def check_instants(times_s: tuple[float, ...]) -> None:
