@@ -20,6 +20,7 @@ average is printed before and after.
 from __future__ import annotations
 
 import argparse
+import inspect
 import time
 
 import numpy as np
@@ -92,7 +93,9 @@ def rows(binning: int, iterations: int, methods: list[str]) -> list[dict]:
                 solver.step()
                 solver.projection()
         else:
-            state_volume, state = method.start(projector, images)
+            # The classical frame's start takes the kept pixels where it has held-out stopping.
+            keep = (weights,) if "keep" in inspect.signature(method.start).parameters else ()
+            state_volume, state = method.start(projector, images, *keep)
 
             def step(method=method, state_volume=state_volume, state=state):
                 method.iterate(projector, state_volume, images, state)
