@@ -48,7 +48,7 @@ class MART(ClassicalMethod):
     name = "mart"
     description = "Multiplicative ART per view block with MLOS start (Tomo-PIV standard)"
     Params = MARTParams
-    profiles = {"quick": {"iterations": 5}, "paper": {}}
+    profiles = {"quick": {"iterations": 20}, "paper": {}}  # most iterations: the held-out pixels stop it
 
     def start(self, projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None
               ) -> tuple[np.ndarray, dict]:

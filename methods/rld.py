@@ -39,8 +39,8 @@ PSF_CHOICES = ("fixed", "focus", "model")
 class RLDParams(ClassicalParams):
     """RLD settings; ML-EM converges slowly, so it takes more sweeps than MART/SART."""
 
-    iterations: int = 50
-    """Multiplicative updates over all views per instant."""
+    iterations: int = 80
+    """Most multiplicative updates over all views per instant (the held-out pixels stop it earlier)."""
     relaxation: float = 1.0
     """Exponent λ of the update factor, in (0, 2); 1 is plain ML-EM."""
     eval_every: int = 5
@@ -62,7 +62,7 @@ class RLD(ClassicalMethod):
     name = "rld"
     description = "Richardson-Lucy / ML-EM over all views, optional (depth-dependent) Gaussian PSF"
     Params = RLDParams
-    profiles = {"quick": {"iterations": 20}, "paper": {}}
+    profiles = {"quick": {}, "paper": {}}
 
     @property
     def psf_sigma_px(self) -> float:

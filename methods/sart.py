@@ -45,7 +45,7 @@ class SART(ClassicalMethod):
     name = "sart"
     description = "Simultaneous ART per view block, non-negative (Andersen & Kak 1984)"
     Params = SARTParams
-    profiles = {"quick": {"iterations": 8}, "paper": {}}
+    profiles = {"quick": {"iterations": 40}, "paper": {}}  # most iterations: the held-out pixels stop it
 
     def start(self, projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None
               ) -> tuple[np.ndarray, dict]:

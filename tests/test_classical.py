@@ -217,7 +217,7 @@ def test_params_profiles_and_registration():
         for profile in ("quick", "paper"):
             params = cls.make_params(profile)
             assert params.iterations >= 1 and params.nz is None
-        assert cls.make_params("quick").iterations < cls.make_params("paper").iterations
+        assert cls.make_params("quick").iterations <= cls.make_params("paper").iterations  # maxima: a stop ends it
 
 
 def test_resample_is_exact_for_a_linear_field():
@@ -261,7 +261,8 @@ def test_the_held_out_pixels_choose_the_returned_iterate_and_stop_the_run(proble
     noisy = np.clip(prob.images + rng.normal(0, 0.1 * prob.images.max(), prob.images.shape), 0, None)
     noisy_problem = Problem("noisy", GEOMETRY, noisy.astype(np.float32), prob.times_s, EVAL_GRID)
     recorder = Recorder()
-    recon = _method(name, iterations=200, holdout_fraction=0.07, patience=3, eval_every=50).reconstruct(
+    recon = _method(name, iterations=200, holdout_fraction=0.07, patience=3, eval_every=50,
+                    holdout_tolerance=0.0).reconstruct(
         noisy_problem, monitor=recorder)
     mean_error = recon.history.groupby("iteration").heldout_error.mean()
     best = int(mean_error.idxmin())
@@ -269,3 +270,19 @@ def test_the_held_out_pixels_choose_the_returned_iterate_and_stop_the_run(proble
     assert recon.iterations == best + 3 < 200
     scored = dict(recorder.iterates)
     np.testing.assert_array_equal(scored[best], recon.volumes)
+
+
+@pytest.mark.slow
+def test_sart_stops_on_quick_lab_images_within_a_fifth_of_its_oracle_velocity_error(tmp_path):
+    """The truth-free stop lands within 20 % of the best velocity error of the scored iterates (the engine's
+    oracle), on the quick Poiseuille case under lab imaging (docs/decisions.md: all methods and presets)."""
+    import pandas as pd
+    from bench import cli
+
+    out = tmp_path / "results"
+    assert cli.main(["run", "--profile", "quick", "--methods", "sart", "--datasets", "poiseuille",
+                     "--set", "sart.eval_every=1", "--data", str(tmp_path / "data"), "--out", str(out),
+                     "--quiet"]) == 0
+    row = pd.read_parquet(next(out.glob("quick-*/results.parquet"))).iloc[0]
+    assert row["iterations"] < 40  # stopped by the held-out pixels, not by the most iterations
+    assert 0 <= row["stop_gap_velocity_pct"] <= 20

@@ -394,3 +394,15 @@ def test_quick_lab_poiseuille_new_methods_beat_back_projection_and_the_z_smear(t
             base = rows.loc[baseline, "velocity_rms_pct"]
             assert not math.isnan(rows.loc[name, "velocity_rms_pct"]), name
             assert math.isnan(base) or rows.loc[name, "velocity_rms_pct"] < base, (name, baseline)
+
+
+def test_a_tolerance_prefers_the_latest_iterate_as_good_as_the_best():
+    stopping = EarlyStopping(patience=2, tolerance=0.01)
+    for iteration, error in enumerate([1.0, 0.50, 0.498, 0.502, 0.5035]):
+        stopping.update(iteration, error)
+    assert stopping.best_error == 0.498 and stopping.best_iteration == 3  # 0.502 ≤ 1.01 · 0.498 < 0.5035
+    assert not stopping.should_stop
+    stopping.update(5, 0.51)
+    assert stopping.should_stop  # two iterations beyond it
+    with pytest.raises(ParameterError):
+        EarlyStopping(tolerance=-0.1)

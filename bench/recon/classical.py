@@ -77,6 +77,10 @@ class ClassicalParams:
     """Seed of the held-out pixels."""
     patience: int = 5
     """Iterations without a lower held-out error before the method stops."""
+    holdout_tolerance: float = 0.01
+    """Relative held-out error within which a later iterate counts as good as the best and is preferred (the
+    sharper one): about 1.5× the relative spread 1/√(2N) of the norm of N ≈ 13 000 held-out pixels' errors at
+    quick size (docs/decisions.md, "Stopping without the truth")."""
 
     # Upper bound of ``relaxation`` and whether it is allowed itself.
     relaxation_bound: ClassVar[tuple[float, bool]] = (2.0, False)
@@ -99,6 +103,8 @@ class ClassicalParams:
             raise ParameterError(f"holdout_fraction must lie in [0, 0.5), not {self.holdout_fraction}")
         if self.patience < 1:
             raise ParameterError(f"patience must be ≥ 1 iterations, not {self.patience}")
+        if not (math.isfinite(self.holdout_tolerance) and 0 <= self.holdout_tolerance < 1):
+            raise ParameterError(f"holdout_tolerance must lie in [0, 1), not {self.holdout_tolerance}")
 
 
 def isotropic_nz(geometry: FIMicGeometry, bounds_um=DEFAULT_BOUNDS_UM) -> int:
@@ -199,7 +205,7 @@ class ClassicalMethod(Method):
         images = [np.ascontiguousarray(problem.images[i], dtype=np.float32) for i in range(problem.n_instants)]
         masks = [holdout_mask(b, p.holdout_fraction, p.holdout_seed + i) if p.holdout_fraction > 0 else None
                  for i, b in enumerate(images)]
-        stopping = EarlyStopping(p.patience)
+        stopping = EarlyStopping(p.patience, tolerance=p.holdout_tolerance)
         rows: list[dict[str, float]] = []
         scored: set[int] = set()
         best: list[np.ndarray] = []

@@ -66,16 +66,23 @@ class EarlyStopping:
 
     Feed it ``update(iteration, error)`` after every iteration; it returns
     True when that iteration is the new best (the caller then keeps a copy
-    of the volume). NaN errors never improve.
+    of the volume). NaN errors never improve. With a ``tolerance`` > 0 the
+    best is the latest iteration whose error lies within ``tolerance``
+    (relative) of the lowest: iterates the held-out pixels cannot tell apart
+    from the best, of which the later one is the sharper (``best_error``
+    stays the lowest error).
     """
 
-    def __init__(self, patience: int = 5, min_delta: float = 0.0) -> None:
+    def __init__(self, patience: int = 5, min_delta: float = 0.0, tolerance: float = 0.0) -> None:
         if patience < 1:
             raise ParameterError(f"patience must be ≥ 1 iterations, not {patience}")
         if not (math.isfinite(min_delta) and min_delta >= 0):
             raise ParameterError(f"min_delta must be a finite number ≥ 0, not {min_delta}")
+        if not (math.isfinite(tolerance) and tolerance >= 0):
+            raise ParameterError(f"tolerance must be a finite fraction ≥ 0, not {tolerance}")
         self.patience = patience
         self.min_delta = min_delta
+        self.tolerance = tolerance
         self.best_iteration: int | None = None
         self.best_error = math.inf
         self.last_iteration: int | None = None
@@ -85,6 +92,9 @@ class EarlyStopping:
         self.last_iteration = iteration
         if error < self.best_error - self.min_delta:
             self.best_iteration, self.best_error = iteration, float(error)
+            return True
+        if self.tolerance > 0 and error <= self.best_error * (1 + self.tolerance):
+            self.best_iteration = iteration
             return True
         return False
 
