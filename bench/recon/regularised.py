@@ -39,7 +39,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import pandas as pd
 
-from bench.core.errors import DatasetError, ParameterError
+from bench.core.errors import DatasetError
 from bench.core.plugins import MonitorCallback
 from bench.core.problem import Problem, Reconstruction
 from bench.recon.classical import ClassicalMethod, ClassicalParams, resample
@@ -49,21 +49,11 @@ from bench.recon.projector import ShiftAddProjector
 
 @dataclass(frozen=True)
 class HeldOutParams(ClassicalParams):
-    """Classical settings plus the held-out rule; ``iterations`` is the most a candidate may run."""
+    """The classical settings, held-out rule included; ``iterations`` is the most a candidate may run."""
 
-    holdout_fraction: float = 0.07
-    """Fraction of every view's pixels held out to choose the iterate (0: fit all pixels, run all iterations)."""
-    holdout_seed: int = 0
-    """Seed of the held-out pixels."""
-    patience: int = 5
-    """Iterations without a lower held-out error before an instant stops."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if not (math.isfinite(self.holdout_fraction) and 0 <= self.holdout_fraction < 0.5):
-            raise ParameterError(f"holdout_fraction must lie in [0, 0.5), not {self.holdout_fraction}")
-        if self.patience < 1:
-            raise ParameterError(f"patience must be ≥ 1 iterations, not {self.patience}")
+    holdout_tolerance: float = 0.0
+    """Relative held-out error within which a later iterate counts as the best (0: the lowest error's iterate,
+    which every figure of docs/methods.md used; the classical methods take 0.01)."""
 
 
 class Solver(Protocol):
@@ -130,7 +120,7 @@ class HeldOutMethod(ClassicalMethod):
             tic = time.perf_counter()
             tracks = [_Track(self.solver(projector, b, None if m is None else (~m).astype(np.float32), candidate),
                              b, m) for b, m in zip(images, masks)]
-            stopping = EarlyStopping(p.patience)
+            stopping = EarlyStopping(p.patience, tolerance=p.holdout_tolerance)
             best: list[np.ndarray] = []
             local = 0
             while True:
