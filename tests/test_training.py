@@ -242,3 +242,26 @@ def test_medium_profiles_lie_between_quick_and_paper(methods):
             return p.iterations * p.rays * p.samples
 
         assert work(quick) < work(medium) < work(paper)
+
+
+def test_the_held_out_lattice_stops_training_and_the_best_field_is_returned(problem, methods, monkeypatch):
+    """Scripted held-out NRMSEs falling to a minimum at the 3rd evaluation, then rising: training stops two
+    evaluations later and returns the field of the 3rd, the very volumes the monitor scored there."""
+    import bench.neural.train as train
+
+    script = iter([0.5, 0.3, 0.2, 0.25, 0.3, 0.35, 0.4])
+    real = train.holdout_metrics
+
+    def scripted(field, data, samples):
+        nrmse = next(script)
+        return [{**m, "proj_nrmse": nrmse} for m in real(field, data, samples)]
+
+    scored = {}
+    cls = methods["hash"]
+    params = cls.make_params("paper", {**TINY, "iterations": 70, "eval_every": 10, "holdout_patience": 2})
+    monkeypatch.setattr(train, "holdout_metrics", scripted)
+    recon = cls(params).reconstruct(problem, progress=lambda i, n: None,
+                                    monitor=lambda it, v: scored.__setitem__(it, v() if callable(v) else v))
+    assert recon.info["stopped"] == "holdout" and recon.iterations == 50
+    assert recon.info["best_iteration"] == 30
+    np.testing.assert_array_equal(recon.volumes, scored[30])

@@ -19,7 +19,11 @@ every EI, at most 32 × 32 per EI) is held out of training; its rendered
 sub-images give the projection SSIM and NRMSE of the history every
 ``eval_every`` iterations; at the same cadence the field evaluated on the
 whole eval grid goes to the engine's monitor, which scores it (the method
-never sees the truth). ``wall_s`` counts training time only (evaluation
+never sees the truth). The held-out NRMSE (mean over instants) also
+chooses when to stop: after ``holdout_patience`` evaluations without a
+lower one training ends, and the field of the lowest is returned
+(``info["best_iteration"]``; the rule of :mod:`bench.recon.holdout`, on the
+held-out lattice). ``wall_s`` counts training time only (evaluation
 excluded; its total is ``info["eval_s"]``).
 
 With a checkpoint folder the state (:class:`bench.neural.checkpoint.TrainingState`)
@@ -95,6 +99,7 @@ class TrainingParams:
     ray_sampling: str = "uniform"  # "uniform", or "intensity": rays drawn by pixel intensity (bench.neural.sampling)
     uniform_fraction: float = 0.25  # share of the ray draws spread uniformly over the pixels (intensity sampling)
     depth_sampling: str = "uniform"  # "uniform" strata, or "occupancy": depths where a back-projection sees light
+    holdout_patience: int = 3  # evaluations without a lower held-out NRMSE before training stops (0: never)
 
     def __post_init__(self) -> None:
         positive = {"rays": self.rays, "samples": self.samples, "iterations": self.iterations,
@@ -115,6 +120,9 @@ class TrainingParams:
         if not 0 < self.uniform_fraction <= 1:
             raise ParameterError(f"uniform_fraction must lie in (0, 1] (a floor keeps the loss unbiased), "
                                  f"not {self.uniform_fraction}")
+        if self.holdout_patience < 0:
+            raise ParameterError(f"holdout_patience must be ≥ 0 evaluations (0: train every iteration), "
+                                 f"not {self.holdout_patience}")
         check_device(self.device)
 
 
@@ -369,12 +377,16 @@ def train_field(
             evaluate_grid(field, problem.eval_grid, float(t), device) for t in data.times.tolist()
         ]).astype(np.float32) * np.float32(data.image_scale)
 
+    best = _BestField()
+
     def evaluate() -> None:
         nonlocal eval_s
         start = time.perf_counter()
         field.eval()
-        for instant, values in enumerate(holdout_metrics(field, data, params.samples)):
+        metrics = holdout_metrics(field, data, params.samples)
+        for instant, values in enumerate(metrics):
             state.rows[-data.n_instants + instant].update(values)
+        best.update(state.iteration, float(np.mean([m["proj_nrmse"] for m in metrics])), field)
         if monitor is not None:
             monitor(state.iteration, volumes_now)
         field.train()
@@ -412,6 +424,8 @@ def train_field(
                     raise diverged(f"a network parameter became NaN or infinite at iteration {state.iteration}")
                 evaluate()
                 checkpoint.save(state)
+                if params.holdout_patience and best.evaluations_since >= params.holdout_patience:
+                    stopped = "holdout"
             if (params.time_budget_s is not None and calls == 1 and resumed_from is None
                     and state.train_s > params.time_budget_s and state.iteration < params.iterations):
                 raise ParameterError(
@@ -422,21 +436,47 @@ def train_field(
             bar.set_postfix(loss=f"{loss.item():.3e}")
             if progress is not None:
                 progress(state.iteration, params.iterations)
+            if stopped == "holdout":
+                break
     finally:
         bar.close()
-    if stopped != "completed" and _finite(field):
+    if stopped not in ("completed", "holdout") and _finite(field):
         if state.rows and "proj_ssim" not in state.rows[-1]:
             evaluate()
         checkpoint.save(state)
+    if params.holdout_patience:
+        best.restore(field)  # the evaluated field with the lowest held-out NRMSE
 
     start = time.perf_counter()
     volumes = volumes_now()
     eval_s += time.perf_counter() - start
     info = _info(data, params, implementation, checkpoint.path, resumed_from, field)
-    info.update({"stopped": stopped, "train_s": state.train_s, "eval_s": eval_s,
+    info.update({"stopped": stopped, "train_s": state.train_s, "eval_s": eval_s, "best_iteration": best.iteration,
                  "seconds_per_iteration": state.train_s / state.iteration if state.iteration else float("nan")})
     return Reconstruction(volumes=volumes, history=_history(state.rows), iterations=state.iteration,
                           device=str(device), info=info)
+
+
+class _BestField:
+    """The evaluated field with the lowest mean held-out NRMSE over the instants: its iteration and weights."""
+
+    def __init__(self) -> None:
+        self.iteration: int | None = None
+        self.nrmse = math.inf
+        self.evaluations_since = 0
+        self._weights: dict[str, torch.Tensor] | None = None
+
+    def update(self, iteration: int, nrmse: float, field: nn.Module) -> None:
+        if nrmse < self.nrmse:
+            self.iteration, self.nrmse, self.evaluations_since = iteration, nrmse, 0
+            self._weights = {k: v.detach().clone() for k, v in field.state_dict().items()}
+        else:
+            self.evaluations_since += 1
+
+    def restore(self, field: nn.Module) -> None:
+        """Load the best weights into ``field`` (nothing before the first evaluation)."""
+        if self._weights is not None:
+            field.load_state_dict(self._weights)
 
 
 def _history(rows: list[dict[str, float]]) -> pd.DataFrame:
