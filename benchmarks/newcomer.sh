@@ -10,6 +10,7 @@
 set -euo pipefail
 repo=${1:-$(cd "$(dirname "$0")/.." && pwd)}
 work=${2:-$(mktemp -d)}
+mkdir -p "$work"
 [ "${KEEP:-0}" = 1 ] || trap 'rm -rf "$work"' EXIT
 load() { cut -d' ' -f1 /proc/loadavg; }
 timed() {  # timed LABEL COMMAND...: run it in WORK (the clone once it exists), its output to LABEL.log
