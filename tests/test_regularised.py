@@ -372,6 +372,34 @@ def test_each_method_declares_quick_and_paper_profiles():
         assert not cls.baseline
 
 
+def test_on_a_sheared_noisy_pair_they_beat_the_z_smear_and_back_projection():
+    """The engine's mask and velocity metrics on the moved instant of tilted beamlets at 100 photons (fast)."""
+    from bench.core.problem import Beamlet
+    from bench.core.truth import Truth
+    from bench.scoring.evaluation import Evaluator
+
+    beamlets = tuple(Beamlet(x, y) for y in (-250.0, 250.0) for x in (-500.0, 0.0, 500.0))
+    points, sigma, shear = GRID.points_um(), 90.0 / 2.3548, 0.2  # beamlet x moves by shear·z at t₁
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    truth = np.stack([sum(np.exp(-((x - b.x_um - s * z) ** 2 + (y - b.y_um) ** 2) / (2 * sigma**2)) for b in beamlets)
+                      for s in (0.0, shear)]).astype(np.float32)
+    clean = np.stack([PROJECTOR.forward(v) for v in truth])
+    images = np.random.default_rng(4).poisson(clean * (100.0 / clean.max())).astype(np.float32)
+    problem = Problem("sheared", GEOMETRY, images, np.array([0.0, 0.1]), GRID)
+    flow = Truth(truth, beamlets, lambda p, i, j: p + (j - i) * np.stack([shear * p[:, 2], 0 * p[:, 2], 0 * p[:, 2]],
+                                                                         axis=1))
+    metrics = [default_registry().get("metrics", m)() for m in ("beamlet_mask", "velocity")]
+    scores = {name: Evaluator(metrics, problem, flow).score(_method(name).reconstruct(problem).volumes).per_instant[1]
+              for name in METHODS + ["zsmear", "backprojection"]}
+    for name in METHODS:
+        for baseline in ("zsmear", "backprojection"):
+            assert scores[name]["mask_nrmse"] < 0.5 * scores[baseline]["mask_nrmse"], (name, baseline)
+            # The z-smear of a tilted beamlet is one wide blur: its velocity is rejected, or worse.
+            base = scores[baseline]
+            assert base["velocity_rejected_frac"] > 0.5 or scores[name]["velocity_rms_pct"] < base["velocity_rms_pct"]
+        assert scores[name]["velocity_rejected_frac"] == 0 and scores[name]["velocity_rms_pct"] < 5, name
+
+
 # ------------------------------------------------------------------ end to end, through the engine
 
 @pytest.mark.slow
