@@ -404,7 +404,7 @@ def test_on_a_sheared_noisy_pair_they_beat_the_z_smear_and_back_projection():
 
 @pytest.mark.slow
 def test_quick_lab_poiseuille_new_methods_beat_back_projection_and_the_z_smear(tmp_path):
-    """`python -m bench run --profile quick --imaging lab` on poiseuille: velocity and mask NRMSE of the moved instant."""
+    """`bench run --profile quick --imaging lab` on poiseuille: velocity and mask NRMSE of the moved instant."""
     from bench.run.plan import make_plan
     from bench.run.runner import run
     from bench.store.reader import read_results
