@@ -192,19 +192,26 @@ class ClassicalMethod(Method):
         """One sweep over all views; may update ``volume`` in place; returns it."""
         raise NotImplementedError
 
-    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
-                    monitor: MonitorCallback | None = None) -> Reconstruction:
-        """Reconstruct every instant of ``problem.images`` independently, in lockstep (module docstring)."""
-        p = self.params
-        projector = self.projector(problem)
+    def fitting_data(self, problem: Problem, projector: ShiftAddProjector
+                     ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+        """Each instant's images (views, h, w) float32 and its held-out mask (True: held out; None: none)."""
         if problem.images.shape[1:] != projector.image_shape:
             raise DatasetError(
                 f"images are {problem.images.shape[1:]} (views, h, w) but the geometry gives "
                 f"{projector.image_shape}: bin the EIs as geometry.binning = {problem.geometry.binning} says"
             )
-        images = [np.ascontiguousarray(problem.images[i], dtype=np.float32) for i in range(problem.n_instants)]
+        p = self.params
+        images = [np.ascontiguousarray(b, dtype=np.float32) for b in problem.images]
         masks = [holdout_mask(b, p.holdout_fraction, p.holdout_seed + i) if p.holdout_fraction > 0 else None
                  for i, b in enumerate(images)]
+        return images, masks
+
+    def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
+                    monitor: MonitorCallback | None = None) -> Reconstruction:
+        """Reconstruct every instant of ``problem.images`` independently, in lockstep (module docstring)."""
+        p = self.params
+        projector = self.projector(problem)
+        images, masks = self.fitting_data(problem, projector)
         stopping = EarlyStopping(p.patience, tolerance=p.holdout_tolerance)
         rows: list[dict[str, float]] = []
         scored: set[int] = set()

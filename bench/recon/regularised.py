@@ -39,11 +39,10 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import pandas as pd
 
-from bench.core.errors import DatasetError
 from bench.core.plugins import MonitorCallback
 from bench.core.problem import Problem, Reconstruction
 from bench.recon.classical import ClassicalMethod, ClassicalParams, resample
-from bench.recon.holdout import EarlyStopping, heldout_error, holdout_mask
+from bench.recon.holdout import EarlyStopping, heldout_error
 from bench.recon.projector import ShiftAddProjector
 
 
@@ -101,12 +100,7 @@ class HeldOutMethod(ClassicalMethod):
                     monitor: MonitorCallback | None = None) -> Reconstruction:
         p = self.params
         projector = self.projector(problem)
-        if problem.images.shape[1:] != projector.image_shape:
-            raise DatasetError(f"images are {problem.images.shape[1:]} (views, h, w) but the geometry gives "
-                               f"{projector.image_shape}: bin the EIs as geometry.binning says")
-        images = [np.ascontiguousarray(b, dtype=np.float32) for b in problem.images]
-        masks = [holdout_mask(b, p.holdout_fraction, p.holdout_seed + i) if p.holdout_fraction > 0 else None
-                 for i, b in enumerate(images)]
+        images, masks = self.fitting_data(problem, projector)
         candidates = self.candidates()
         rows: list[dict[str, Any]] = []
         total = p.iterations * len(candidates)
