@@ -348,3 +348,27 @@ def test_velocity_metric_scores_every_pair_of_consecutive_instants():
     assert sorted(table["pair"].unique()) == [0, 1] and set(table["source"]) == {"recon", "truth"}
     assert values["velocity_rejected_frac"] == 0 and values["velocity_rms_pct"] < 1.0
     assert values["velocity_scored_slices"] == 2 * len(BEAMLETS) * grid.shape[0]
+
+
+def test_the_truth_floor_of_a_pair_metric_is_measured_once_per_evaluator():
+    """The floor depends on the truth alone: stacks scored with one floor cache measure the truth once."""
+    import pandas as pd
+    from bench.scoring.evaluation import over_pairs_with_floor
+
+    truth = np.random.default_rng(0).random((2, 4, 4, 4)).astype(np.float32)
+    measured = []
+
+    def pair_table(stack, i):
+        measured.append(stack is truth)
+        return pd.DataFrame({"d": [float(stack[i + 1].mean() - stack[i].mean())]})
+
+    def errors(table):
+        return {"d": float(table["d"].sum())}
+
+    first = scoring_of(truth * 0.5, truth)
+    second = Scoring(first.problem, first.truth, truth * 2, floors=first.floors)
+    for scoring in (first, second):
+        values, table = over_pairs_with_floor(scoring.volumes, scoring, pair_table, errors)
+        assert values["truth_d"] == pytest.approx(float(truth[1].mean() - truth[0].mean()))
+        assert set(table["source"]) == {"recon", "truth"}
+    assert measured == [False, True, False]  # the truth measured for the first stack only

@@ -68,6 +68,9 @@ class Scoring:
     volumes: np.ndarray
     _pairs: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     _maps: dict[tuple[int, str, float], np.ndarray | None] = field(default_factory=dict, repr=False)
+    floors: dict[Any, tuple[dict[str, float], pd.DataFrame]] = field(default_factory=dict, repr=False)
+    """The truth's own scores of the pair metrics (the estimator's floor), by metric: they depend on the truth
+    alone, so an :class:`Evaluator` shares this dict between the stacks it scores."""
 
     @property
     def grid(self):
@@ -99,16 +102,21 @@ def over_pairs_with_floor(volumes: np.ndarray, scoring: Scoring,
     """A pair metric's values on the reconstruction and, prefixed ``truth_``, on the truth itself (the floor of
     the estimator): ``pair_table(stack, i)`` measures instant i → i + 1 of a stack, ``errors`` scores the
     concatenated table of every consecutive pair. The returned table has ``pair`` and ``source`` columns."""
-    values: dict[str, float] = {}
-    tables = []
-    for source, stack in (("recon", volumes), ("truth", scoring.truth.volumes)):
-        if stack is None:
-            continue
+    def measured(stack: np.ndarray, source: str, prefix: str) -> tuple[dict[str, float], pd.DataFrame]:
         table = pd.concat([pair_table(stack, i).assign(pair=i) for i in range(scoring.problem.n_instants - 1)],
                           ignore_index=True)
-        prefix = "" if source == "recon" else "truth_"
-        values.update({prefix + k: v for k, v in errors(table).items()})
-        tables.append(table.assign(source=source))
+        return {prefix + k: v for k, v in errors(table).items()}, table.assign(source=source)
+
+    values, table = measured(volumes, "recon", "")
+    tables = [table]
+    if scoring.truth.volumes is not None:
+        # One floor per metric (its errors and its pair table's code): the truth does not change between stacks.
+        key = (errors.__module__, errors.__qualname__, getattr(pair_table, "__code__", pair_table))
+        if key not in scoring.floors:
+            scoring.floors[key] = measured(scoring.truth.volumes, "truth", "truth_")
+        floor_values, floor_table = scoring.floors[key]
+        values.update(floor_values)
+        tables.append(floor_table)
     return values, pd.concat(tables, ignore_index=True)
 
 
@@ -128,6 +136,7 @@ class Evaluator:
 
     def __init__(self, metrics: Sequence[Any], problem: Problem, truth: Truth) -> None:
         self.problem, self.truth = problem, truth
+        self._floors: dict[Any, tuple[dict[str, float], pd.DataFrame]] = {}
         self.warnings: list[str] = []
         self.declared: dict[str, tuple[Column, ...]] = {}
         self.metrics: list[Any] = []
@@ -187,7 +196,7 @@ class Evaluator:
 
     def score(self, volumes: np.ndarray) -> Scores:
         """Every metric's values on ``volumes`` (instants, nz, ny, nx)."""
-        scoring = Scoring(self.problem, self.truth, volumes)
+        scoring = Scoring(self.problem, self.truth, volumes, floors=self._floors)
         per_instant: list[dict[str, float]] = [{} for _ in range(self.problem.n_instants)]
         tables: dict[str, pd.DataFrame] = {}
         for metric in list(self.metrics):
