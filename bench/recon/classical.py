@@ -233,9 +233,11 @@ class ClassicalMethod(Method):
                 errors.append(heldout_error(projection, b, mask) if mask is not None else math.nan)
                 rows.append({"instant": instant, "iteration": iteration, "wall_s": wall_s,
                              "residual": _relative_residual(projection, b), "heldout_error": errors[-1]})
-            if masks[0] is None or stopping.update(iteration, float(np.mean(errors))):
-                best[:] = [v.copy() for v in volumes]
-                stopping.best_iteration = iteration
+            if masks[0] is not None and stopping.update(iteration, float(np.mean(errors))):
+                if not best:  # one buffer per instant, refilled at every new best (iterates change in place)
+                    best[:] = [np.empty_like(v) for v in volumes]
+                for kept, volume in zip(best, volumes):
+                    np.copyto(kept, volume)
 
         tic = time.perf_counter()
         keeps = [None if m is None else (~m).astype(np.float32) for m in masks]
@@ -262,6 +264,8 @@ class ClassicalMethod(Method):
                 break
         if progress is not None and iteration < p.iterations:
             progress(p.iterations, p.iterations)
+        if masks[0] is None:  # every pixel fitted: the last iterate is returned, no copy kept on the way
+            best[:], stopping.best_iteration = volumes, iteration
         chosen = stopping.best_iteration
         if chosen not in scored:  # the returned iterate, scored at its own iteration
             report(chosen, best)
