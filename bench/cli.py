@@ -165,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imaging", default=COMMAND_LINE_PRESET, help=IMAGING_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--workers", type=int, default=1, help="parallel jobs in a local process pool (default 1)")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="run every job N times, each repetition redrawing the camera noise, the calibration error "
+                        "and the method's seed; the leaderboard then gives medians, 95%% bootstrap intervals and "
+                        "ties (default 1)")
     p.add_argument("--wide", action="store_true",
                    help="print every result column in the leaderboard with its full heading (default: the "
                         "headline columns with short labels, within 100 columns)")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from bench.scoring.velocity import beamlet_displacements
+from bench.core.correlation import beamlet_displacements
 
 from benchmarks import poiseuille_case
 

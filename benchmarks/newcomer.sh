@@ -11,6 +11,9 @@ set -euo pipefail
 repo=${1:-$(cd "$(dirname "$0")/.." && pwd)}
 work=${2:-$(mktemp -d)}
 mkdir -p "$work"
+if [ -e "$work/clone" ]; then  # the clone must be fresh: an old one would be timed instead
+  echo "newcomer.sh: $work/clone exists; give a new or empty WORK_FOLDER" >&2; exit 2
+fi
 [ "${KEEP:-0}" = 1 ] || trap 'rm -rf "$work"' EXIT
 load() { cut -d' ' -f1 /proc/loadavg; }
 timed() {  # timed LABEL COMMAND...: run it in WORK (the clone once it exists), its output to LABEL.log

@@ -17,34 +17,10 @@ projection SSIM 0.99, volume SSIM 0.90 / 0.92 and displacement 32 µm.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import partial
 
-from bench.neural.hash_encoding import check_implementation, make_hash_encoding, resolve_implementation
-from bench.neural.hash_grid import HashGridLayout
-from bench.neural.method import FieldParams, NeuralMethod
-
-
-@dataclass(frozen=True)
-class HashParams(FieldParams):
-    """Hash-encoded FluidNeRF; every hyperparameter of thesis Table 4.1 is settable."""
-
-    learning_rate: float = 1e-2  # instant-NGP's rate for hash tables (module docstring: why not 1e-4)
-    levels: int = 12  # L, Table 4.3
-    features: int = 2  # F, Table 4.3
-    log2_table_size: int = 19  # log2 T, Table 4.3
-    coarse_resolution: int = 64  # N_min, Table 4.3
-    fine_resolution: int = 512  # N_max, Table 4.3
-    implementation: str = "auto"  # auto, reference (PyTorch), fast (compiled CPU), tcnn (tiny-cuda-nn, CUDA)
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        self.layout()
-        check_implementation(self.implementation, self.device)
-
-    def layout(self) -> HashGridLayout:
-        return HashGridLayout(self.levels, self.features, self.log2_table_size,
-                              self.coarse_resolution, self.fine_resolution)
+from bench.neural.hash_encoding import make_hash_encoding, resolve_implementation
+from bench.neural.method import HASH_QUICK_PROFILE, HashParams, NeuralMethod
 
 
 class Hash(NeuralMethod):
@@ -55,8 +31,7 @@ class Hash(NeuralMethod):
     # sampling: mask NRMSE 0.114 against 0.121, velocity error 14 % against 13 % of u_max; 512 × 32: 0.124, 15 %);
     # with the sampling below 0.080 and 8.9 %, in 26 s instead of 45 s on 2 cores.
     profiles = {
-        "quick": {"iterations": 600, "rays": 768, "samples": 24, "log2_table_size": 17, "eval_every": 100,
-                  "ray_sampling": "intensity", "depth_sampling": "occupancy"},  # docs/neural.md: sampling
+        "quick": {"iterations": 600, **HASH_QUICK_PROFILE},
         # medium (``reproduce thesis``: binning 2, 128³): the paper network, a quarter of the paper batch, half its
         # iterations, sampling where the signal is (docs/thesis.md)
         "medium": {"iterations": 2000, "rays": 1024, "samples": 32, "eval_every": 250,

@@ -6,8 +6,11 @@ Per view block n (Elsinga et al. 2006; Herman & Lent 1976)::
 
 The bilinear weights of the shift-and-add projector sum to 1 per voxel and
 view, so A_nᵀ log(·) is the weighted mean log ratio of the voxel's pixels.
-Start (MLOS-style): a uniform volume carrying the measured total intensity,
-with every voxel seen by a zero pixel in any view set to 0. Ratios are
+The images are first prepared as Tomo-PIV does
+(:mod:`bench.recon.image_preparation`: a Gaussian smoothing of σ = 3 sensor
+pixels; optionally each view's background level plus k robust σ taken off,
+negatives clipped). Start (MLOS-style): a uniform volume carrying the measured total
+intensity, with every voxel seen by a zero pixel in any view set to 0. Ratios are
 guarded by ε = 10⁻⁶·max(b) in numerator and denominator, so
 A_nᵀ log(·) ≤ ln(1 + max(b)/ε) ≈ 13.8 and the exponential never overflows.
 
@@ -24,7 +27,10 @@ from typing import ClassVar
 import numpy as np
 import torch
 
+from bench.core.errors import ParameterError
+from bench.core.problem import Problem
 from bench.recon.classical import ClassicalMethod, ClassicalParams, uniform_level
+from bench.recon.image_preparation import tomo_piv_prepared
 from bench.recon.projector import ShiftAddProjector
 
 _EPS_OF_PEAK = 1e-6
@@ -40,8 +46,23 @@ class MARTParams(ClassicalParams):
     """MART exponent μ, in (0, 1]."""
     eval_every: int = 1
     """Hand the volumes to the engine for scoring every this many iterations."""
+    smoothing_px: float = 3.0
+    """Gaussian σ of the image smoothing, in unbinned sensor pixels (0: none). Tomo-PIV smooths 2-3 px
+    particles with a 3 × 3 Gaussian; a 90 µm tag spans 27 px at full resolution, and σ = 3 px widens it by
+    under 5 % (docs/decisions.md, "MART at full resolution")."""
+    threshold_sigma: float | None = None
+    """Tomo-PIV's intensity threshold: each view loses its background level plus this many robust σ of it, and
+    what falls below is 0 (none, the default: the smoothed images as recorded; a threshold of 2σ cost MART
+    velocity at both sizes, docs/decisions.md)."""
 
     relaxation_bound: ClassVar[tuple[float, bool]] = (1.0, True)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.smoothing_px >= 0:
+            raise ParameterError(f"mart.smoothing_px must be ≥ 0 sensor px, not {self.smoothing_px}")
+        if self.threshold_sigma is not None and not self.threshold_sigma >= 0:
+            raise ParameterError(f"mart.threshold_sigma must be ≥ 0 (or none), not {self.threshold_sigma}")
 
 
 class MART(ClassicalMethod):
@@ -49,6 +70,13 @@ class MART(ClassicalMethod):
     description = "Multiplicative ART per view block with MLOS start (Tomo-PIV standard)"
     Params = MARTParams
     profiles = {"quick": {"iterations": 20}, "paper": {}}  # most iterations: the held-out pixels stop it
+
+    def fitting_data(self, problem: Problem, projector: ShiftAddProjector
+                     ) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+        """The recorded images prepared as Tomo-PIV does (module docstring), held-out pixels left independent."""
+        images, masks = super().fitting_data(problem, projector)
+        sigma = self.params.smoothing_px / problem.geometry.binning
+        return [tomo_piv_prepared(b, m, sigma, self.params.threshold_sigma) for b, m in zip(images, masks)], masks
 
     def start(self, projector: ShiftAddProjector, images: np.ndarray, keep: np.ndarray | None
               ) -> tuple[np.ndarray, dict]:

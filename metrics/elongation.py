@@ -2,14 +2,18 @@
 
 The FIMic sees the volume within about ±11.5°, so features smear along z.
 For beamlets whose ends lie inside the volume (more than one FWHM from its
-z faces), the profile along z through each beamlet's centre line (advected by
-the true flow at t₁) gives the half-maximum length of the reconstruction and
-of the truth; their difference is the elongation, µm (its magnitude, the
-axial length error, is the headline figure: a reconstruction may also come
-out shorter than the truth). The peak variation is
-the coefficient of variation of the reconstructed profile over the central
-80 % of the truth's half-maximum extent (0 for a uniform beamlet). Undefined
-(NaN) for beamlets running through the whole volume.
+z faces), the half-maximum extent along z of the truth's profile through its
+centre line (advected by the true flow at t₁) is the true length; the
+reconstruction is measured along its OWN axis, fitted to it near the true
+beamlet (:func:`bench.core.beamlet_detection.fit_beamlet_axis`): on a tilted beamlet
+a z-smear is a slab along z, which the true, tilted line leaves after a short
+run (so it would score a fair length), while its own axis runs through the
+whole depth. Their difference is the elongation, µm (its magnitude, the axial
+length error, is the headline figure: a reconstruction may also come out
+shorter than the truth). The peak variation is the coefficient of variation
+of the reconstructed profile over the central 80 % of the truth's
+half-maximum extent (0 for a uniform beamlet). Undefined (NaN) for beamlets
+running through the whole volume.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 
 from bench.core.columns import Column
 from bench.scoring.normalise import NormalisedMetric
+from bench.core.beamlet_detection import fit_beamlet_axis
 from bench.scoring.profiles import beamlet_at, line_profile_z
 from bench.core.problem import Beamlet
 
@@ -51,7 +56,8 @@ def half_maximum_extent(z_um: np.ndarray, values: np.ndarray, *, edges_um: tuple
 
 
 class Elongation(NormalisedMetric):
-    """Half-maximum length along z of each finite beamlet against the truth's; peak variation along it."""
+    """Half-maximum length along z of each finite beamlet, along its own axis, against the truth's; peak
+    variation along it."""
 
     name = "elongation"
     description = "axial half-maximum length of finite beamlets against the truth's (µm); peak variation along them"
@@ -73,13 +79,17 @@ class Elongation(NormalisedMetric):
         if not truth.beamlets or z_range is None or not (
                 z_range[0] > z_lo + truth.fwhm_um and z_range[1] < z_hi - truth.fwhm_um):
             return nan
+        x_um, y_um, z_axis = grid.axis_um("x"), grid.axis_um("y"), grid.axis_um("z")
+        z_mid = 0.5 * (z_axis[0] + z_axis[-1])
         lengths, true_lengths, variations = [], [], []
         for beamlet in truth.beamlets:
             def centre(z_um: np.ndarray, b: Beamlet = beamlet) -> tuple[np.ndarray, np.ndarray]:
                 moved = [beamlet_at(truth, b, instant, float(z)) for z in z_um]
                 return np.array([m.x_um for m in moved]), np.array([m.y_um for m in moved])
 
-            z_um, recon = line_profile_z(v, grid, centre)
+            start = beamlet_at(truth, beamlet, instant, z_mid)
+            own = fit_beamlet_axis(v, x_um, y_um, z_axis, start.x_um, start.y_um, beamlet.fwhm_um)
+            z_um, recon = line_profile_z(v, grid, own.centre_um)
             _, true = line_profile_z(t, grid, centre)
             r0, r1 = half_maximum_extent(z_um, recon, edges_um=(z_lo, z_hi))
             t0, t1 = half_maximum_extent(z_um, true)

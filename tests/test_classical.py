@@ -286,3 +286,41 @@ def test_sart_stops_on_quick_lab_images_within_a_fifth_of_its_oracle_velocity_er
     row = pd.read_parquet(next(out.glob("quick-*/results.parquet"))).iloc[0]
     assert row["iterations"] < 40  # stopped by the held-out pixels, not by the most iterations
     assert 0 <= row["stop_gap_velocity_pct"] <= 20
+
+
+# ------------------------------------------------------------------ Tomo-PIV image preparation (MART)
+def test_image_preparation_takes_off_the_background_and_keeps_the_peak():
+    from bench.recon.image_preparation import tomo_piv_prepared
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[:64, :64]
+    peak = 1000.0 * np.exp(-((xx - 32) ** 2 + (yy - 32) ** 2) / (2 * 3.0**2))
+    images = (50.0 + peak + rng.normal(0, 10, (3, 64, 64))).astype(np.float32)
+    prepared = tomo_piv_prepared(images, None, 1.0, 2.0)
+    far = np.hypot(xx - 32, yy - 32) > 15
+    assert (prepared[:, far] == 0).mean() > 0.99  # the background is empty
+    assert prepared[:, 32, 32] == pytest.approx(peak[32, 32] - 50.0, rel=0.1)  # the peak stands on it
+    as_recorded = tomo_piv_prepared(images - 60.0, None, 0.0, None)
+    assert np.array_equal(as_recorded, np.maximum(images - 60.0, 0))
+
+
+def test_image_preparation_keeps_held_out_pixels_out_of_the_fitted_ones():
+    from bench.recon.image_preparation import tomo_piv_prepared
+
+    rng = np.random.default_rng(1)
+    images = rng.uniform(0, 100, (2, 32, 32)).astype(np.float32)
+    held_out = rng.random(images.shape) < 0.1
+    changed = images.copy()
+    changed[held_out] += 1000.0
+    a, b = (tomo_piv_prepared(x, held_out, 1.5, 2.0) for x in (images, changed))
+    assert np.array_equal(a[~held_out], b[~held_out])  # nothing of a held-out pixel reaches the fit
+    above = held_out & (a > 0)  # a held-out pixel keeps its own value, less the fitted pixels' level
+    assert above.sum() > 10 and np.allclose((b - a)[above], 1000.0, atol=1e-3)
+
+
+def test_mart_refuses_a_negative_smoothing_or_threshold():
+    cls = default_registry().get("methods", "mart")
+    with pytest.raises(ParameterError, match="smoothing_px"):
+        cls.make_params(overrides={"smoothing_px": -1})
+    with pytest.raises(ParameterError, match="threshold_sigma"):
+        cls.make_params(overrides={"threshold_sigma": -0.5})

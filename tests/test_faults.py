@@ -261,7 +261,8 @@ def test_time_to_quality_without_truth_or_a_pair_of_instants_is_empty(plugins, m
 # ------------------------------------------------------------------ the constant baseline on a recording
 def test_the_constant_baseline_finds_no_beamlet_and_no_velocity(recording, tmp_path, capsys):
     from bench.scoring.agreement import VELOCITY_FILE
-    from bench.scoring.recovered_velocity import detect_beamlets, recovered_velocity
+    from bench.core.beamlet_detection import detect_beamlets
+    from bench.scoring.recovered_velocity import recovered_velocity
 
     grid = EvalGrid((16, 16, 16))
     assert detect_beamlets(np.full(grid.shape, 7.5, np.float32), grid) == []

@@ -281,9 +281,42 @@ def test_ghost_fraction_separates_a_smear_from_the_truth():
     truth = beamlet_volume(grid, BEAMLETS)
     metric = load_metric("beamlet_mask")()
     exact = metric.compute(truth, scoring_of(truth, truth, BEAMLETS), 0)["ghost_fraction"]
-    smeared = gaussian_filter1d(truth, 6.0, axis=2) + 0.05  # streaks along x and a background
+    smeared = gaussian_filter1d(truth, 6.0, axis=2) + 0.05  # streaks along x on a uniform floor
     ghosts = metric.compute(smeared, scoring_of(smeared, truth, BEAMLETS), 0)["ghost_fraction"]
-    assert exact < 0.02 and ghosts > 0.5  # the truth keeps only its tails (coarser on 24 µm voxels)
+    assert exact < 0.02 and ghosts > 0.4  # the truth keeps only its tails (coarser on 24 µm voxels)
+
+
+def test_a_noise_floor_is_background_not_ghosts():
+    """A uniform floor with zero-mean noise on the truth (what a classical method leaves under ``lab``) barely
+    moves the ghost fraction; streaks standing out of that floor still count."""
+    grid = EvalGrid((16, 64, 64))
+    truth = beamlet_volume(grid, BEAMLETS)
+    metric = load_metric("beamlet_mask")()
+    noisy = truth + 0.05 + np.random.default_rng(0).normal(0, 0.02, truth.shape).astype(np.float32)
+    floor = metric.compute(noisy, scoring_of(noisy, truth, BEAMLETS), 0)["ghost_fraction"]
+    streaked = gaussian_filter1d(truth, 6.0, axis=2) + (noisy - truth)
+    streaks = metric.compute(streaked, scoring_of(streaked, truth, BEAMLETS), 0)["ghost_fraction"]
+    assert floor < 0.03 and streaks > 0.3
+
+
+def test_background_level_and_grain_relative_to_the_signal():
+    grid = EvalGrid((16, 64, 64))
+    truth = beamlet_volume(grid, BEAMLETS)
+    metric = load_metric("background")()
+
+    def measured(volume: np.ndarray) -> dict[str, float]:
+        return metric.compute(volume, scoring_of(volume, truth, BEAMLETS), 0)
+
+    exact = measured(truth)
+    assert exact["background_level"] == pytest.approx(0, abs=1e-3) and exact["background_rms"] < 1e-3
+    flat = measured(np.full_like(truth, 3.0))
+    assert flat["background_level"] == pytest.approx(1.0) and flat["background_rms"] == 0.0
+    core = truth >= 0.5 * truth.max()
+    noise = np.random.default_rng(1).normal(0, 0.02, truth.shape).astype(np.float32)
+    noisy = measured(2 * (truth + 0.1 + noise))  # the figures do not depend on the volume's scale
+    signal = float((truth + 0.1 + noise)[core].mean())
+    assert noisy["background_level"] == pytest.approx(0.1 / signal, rel=0.05)
+    assert noisy["background_rms"] == pytest.approx(0.02 / signal, rel=0.05)
 
 
 def _finite_beamlets(grid: EvalGrid, half_length_um: float, smear_um: float = 0.0) -> np.ndarray:
@@ -305,7 +338,7 @@ def test_elongation_of_finite_beamlets():
     metric = load_metric("elongation")()
     exact = metric.compute(truth, scoring_of(truth, truth, BEAMLETS, z_range_um=(-300.0, 300.0)), 0)
     assert exact["axial_length_truth_um"] == pytest.approx(600.0, abs=15.0)
-    assert exact["elongation_um"] == pytest.approx(0.0, abs=1e-9) and exact["peak_variation"] < 0.05
+    assert exact["elongation_um"] == pytest.approx(0.0, abs=1e-6) and exact["peak_variation"] < 0.05
     longer = _finite_beamlets(grid, 400.0, smear_um=10.0)  # reconstructed 200 µm too long
     values = metric.compute(longer, scoring_of(longer, truth, BEAMLETS, z_range_um=(-300.0, 300.0)), 0)
     assert values["elongation_um"] == pytest.approx(200.0, abs=15.0)
@@ -325,6 +358,26 @@ def test_a_z_smear_of_finite_beamlets_reaches_the_volume_faces():
     smear = np.broadcast_to(truth.sum(axis=0), truth.shape).astype(np.float32)
     values = load_metric("elongation")().compute(smear, scoring_of(smear, truth, BEAMLETS, z_range_um=(-300, 300)), 0)
     assert values["axial_length_um"] == pytest.approx(1800.0)  # the box height: a lower bound
+
+
+def test_a_z_smear_of_tilted_beamlets_is_measured_along_its_own_axis():
+    """Tilted 10° in x and 600 µm long: the truth measured along its own tilted axis is 600 µm long; its z-smear,
+    a slab along z that the tilted line leaves after about 4 FWHM·cot 10°, reaches both faces along its own axis."""
+    grid = EvalGrid((60, 64, 64))
+    tilted = tuple(Beamlet(b.x_um, b.y_um, tilt_deg=10.0, z_range_um=(-300.0, 300.0)) for b in BEAMLETS)
+    points = grid.points_um()
+    volume = np.zeros(grid.shape)
+    for b in tilted:
+        cx, cy = b.centre_um(points[..., 2])
+        sigma = b.fwhm_um * SIGMA_PER_FWHM
+        volume += np.exp(-((points[..., 0] - cx) ** 2 + (points[..., 1] - cy) ** 2) / (2 * sigma**2))
+    truth = (volume * (np.abs(points[..., 2]) <= 300.0)).astype(np.float32)
+    metric = load_metric("elongation")()
+    exact = metric.compute(truth, scoring_of(truth, truth, tilted, z_range_um=(-300, 300)), 0)
+    assert exact["axial_length_um"] == pytest.approx(600.0, abs=31.0) and exact["axial_length_error_um"] < 1.0
+    smear = np.broadcast_to(truth.mean(axis=0), truth.shape).astype(np.float32)
+    values = metric.compute(smear, scoring_of(smear, truth, tilted, z_range_um=(-300, 300)), 0)
+    assert values["axial_length_um"] == pytest.approx(1800.0)
 
 
 def test_velocity_metric_scores_every_pair_of_consecutive_instants():

@@ -18,7 +18,7 @@ from bench.core.problem import EvalGrid
 from bench.recon.projector import ShiftAddProjector
 from bench.core.registry import default_registry
 from bench.simulation.synthesis import SynthesisParams, render_instant
-from bench.scoring.velocity import beamlet_displacements
+from bench.core.correlation import beamlet_displacements
 
 BEAMLETS = BeamletArray.grid()  # thesis Table 3.2: 3 × 2 beamlets, FWHM 90 µm
 

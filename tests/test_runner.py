@@ -697,7 +697,7 @@ def command_line(plugins, monkeypatch, tmp_path):
     (["--set", "exact.gain=abc"], "parameter 'exact.gain' must be float, not 'abc'"),
     (["--set", "exact.gain=-1"], "exact: gain must be positive"),
     (["--set", "exact.iterations=2.5"], "must be int"),
-    (["--set", "nosuch.x=1"], "no plug-in named 'nosuch'; known: baditerate, beamlet_mask, broken"),
+    (["--set", "nosuch.x=1"], "no plug-in named 'nosuch'; known: background, baditerate, beamlet_mask"),
     (["--set", "exact=1"], "--set takes plugin.key=value"),
     (["--set", "exact.gain"], "--set takes key=value"),
     (["--set", "noisy.x=1"], "method 'noisy' is not in this run"),

@@ -97,7 +97,7 @@ def test_bad_study_files(tmp_path, text, message, capsys):
 
 STUDY_MISTAKES = [
     ("sart.iterations", "srt.iterations",  # in [grid] and rows
-     "key 'srt.iterations': no plug-in named 'srt'; this study's keys start with one of beamlet_mask, "),
+     "key 'srt.iterations': no plug-in named 'srt'; this study's keys start with one of background, beamlet_mask, "),
     ("sart.iterations", "mart.iterations",
      "key 'mart.iterations': method 'mart' is not in this study (methods: sart; datasets: poiseuille)"),
     ('rows = "sart.iterations"', 'rows = "sart.iters"',

@@ -6,7 +6,8 @@ from scipy.ndimage import gaussian_filter, shift
 
 from bench.core.errors import ParameterError
 from bench.core.problem import Beamlet, EvalGrid
-from bench.scoring.velocity import CorrelationSettings, beamlet_displacements, match_window, velocity_errors
+from bench.core.correlation import CorrelationSettings, beamlet_displacements, match_window
+from bench.scoring.velocity import velocity_errors
 
 FWHM_UM = 90.0
 SIGMA_UM = FWHM_UM / 2.3548
@@ -64,7 +65,7 @@ def test_sign_convention_positive_x_and_negative_y():
 def test_masked_correlation_is_opencv_ccoeff_normed_inside_the_slice():
     import cv2
 
-    from bench.scoring.velocity import _masked_normed_correlation
+    from bench.core.correlation import _masked_normed_correlation
 
     rng = np.random.default_rng(2)
     search = gaussian_filter(rng.random((50, 50)), 2).astype(np.float32)

@@ -35,6 +35,7 @@ class Scoring(Protocol):
     problem: Problem
     truth: Truth
     volumes: np.ndarray
+    displacement_um: np.ndarray | None  # the method's own field (Reconstruction.displacement_um), if any
 
     @property
     def grid(self) -> EvalGrid: ...
@@ -44,6 +45,8 @@ class Scoring(Protocol):
     def ssim_map(self, instant: int, method: str, sigma: float = ...) -> np.ndarray | None: ...
 
     def mask(self, instant: int) -> np.ndarray: ...
+
+    def background(self, instant: int) -> tuple[float, float]: ...
 
 PROFILES = ("quick", "paper")
 

@@ -141,6 +141,13 @@ class Reconstruction:
     ``history`` holds the method's own diagnostics, a tidy table with at least
     the columns ``iteration``, ``wall_s`` and ``instant`` plus e.g. ``loss`` /
     ``residual``; the engine joins the scores of the reported iterates to it.
+
+    ``displacement_um`` is the motion a joint scalar-and-motion method reports
+    (None for the others): float32 (n_instants − 1, nz, ny, nx, 3), for each
+    pair i → i + 1 the displacement (dx, dy, dz) in µm of the material found at
+    each voxel centre at instant i (forward, Eulerian at t_i). Its grid spans
+    the eval grid's box; it may be coarser than the eval grid (the engine
+    interpolates it trilinearly between voxel centres).
     """
 
     volumes: np.ndarray
@@ -148,3 +155,4 @@ class Reconstruction:
     iterations: int = 0
     device: str = "cpu"
     info: dict[str, Any] = field(default_factory=dict)
+    displacement_um: np.ndarray | None = None

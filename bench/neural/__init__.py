@@ -8,7 +8,8 @@ is rendered along the orthographic rays of the elemental-image pixels
 (:mod:`~bench.neural.rays`) as a line integral (:mod:`~bench.neural.render`)
 and trained against the measured pixels (:mod:`~bench.neural.train`). The
 method plug-ins ``methods/hash.py`` and ``methods/fourier.py`` build on
-:mod:`~bench.neural.method`.
+:mod:`~bench.neural.method`; ``methods/flowfield.py`` warps one scalar field
+by a smooth displacement per instant (:mod:`~bench.neural.motion`).
 """
 
 from bench.neural.field import NeuralField, seeded_field

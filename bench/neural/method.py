@@ -1,4 +1,4 @@
-"""The shared plug-in machinery of the neural-field methods (``hash``, ``fourier``)."""
+"""The shared plug-in machinery of the neural-field methods (``hash``, ``fourier``, ``flowfield``)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ from torch import nn
 
 from bench.core.errors import ParameterError
 from bench.neural.field import seeded_field
+from bench.neural.hash_encoding import check_implementation
+from bench.neural.hash_grid import HashGridLayout
 from bench.neural.train import TrainingParams, train_field
 from bench.core.plugins import Method, MonitorCallback
 from bench.core.problem import Problem, Reconstruction
@@ -25,6 +27,36 @@ class FieldParams(TrainingParams):
         super().__post_init__()
         if self.depth < 1 or self.width < 1:
             raise ParameterError(f"depth and width must be ≥ 1, not {self.depth} and {self.width}")
+
+
+# The hash field's quick-profile budget and sampling (methods/hash.py gives the measurements behind it); the
+# flowfield's scalar field takes the same.
+HASH_QUICK_PROFILE: dict[str, object] = {
+    "rays": 768, "samples": 24, "log2_table_size": 17, "eval_every": 100,
+    "ray_sampling": "intensity", "depth_sampling": "occupancy",  # docs/neural.md: sampling
+}
+
+
+@dataclass(frozen=True)
+class HashParams(FieldParams):
+    """Hash-encoded FluidNeRF; every hyperparameter of thesis Table 4.1 is settable."""
+
+    learning_rate: float = 1e-2  # instant-NGP's rate for hash tables (methods/hash.py: why not 1e-4)
+    levels: int = 12  # L, Table 4.3
+    features: int = 2  # F, Table 4.3
+    log2_table_size: int = 19  # log2 T, Table 4.3
+    coarse_resolution: int = 64  # N_min, Table 4.3
+    fine_resolution: int = 512  # N_max, Table 4.3
+    implementation: str = "auto"  # auto, reference (PyTorch), fast (compiled CPU), tcnn (tiny-cuda-nn, CUDA)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.layout()
+        check_implementation(self.implementation, self.device)
+
+    def layout(self) -> HashGridLayout:
+        return HashGridLayout(self.levels, self.features, self.log2_table_size,
+                              self.coarse_resolution, self.fine_resolution)
 
 
 class NeuralMethod(Method):

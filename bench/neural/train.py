@@ -181,9 +181,7 @@ class TrainingData:
                 "no pixel ray crosses the measurement box: check the calibration, the view subset and "
                 "the eval grid bounds"
             )
-        times = np.asarray(problem.times_s, dtype=np.float64)
-        span = times.max() - times.min()
-        t_norm = (times - times.min()) / span if span > 0 else np.zeros_like(times)
+        t_norm = normalised_times(problem.times_s)
         hh, ww = lattice[stride // 2 :: stride].shape[0], lattice[0, stride // 2 :: stride].shape[0]
         return cls(
             rays=_to_device(rays, device),
@@ -204,6 +202,13 @@ class TrainingData:
     def view_of(self, pixels: torch.Tensor) -> torch.Tensor:
         _, h, w = self.rays.shape
         return torch.div(pixels, h * w, rounding_mode="floor")
+
+
+def normalised_times(times_s: np.ndarray) -> np.ndarray:
+    """The instants' times mapped to [0, 1] (first 0, last 1; all 0 for one instant): the field's time input."""
+    times = np.asarray(times_s, dtype=np.float64)
+    span = times.max() - times.min()
+    return (times - times.min()) / span if span > 0 else np.zeros_like(times)
 
 
 def _to_device(rays: RayTable, device: torch.device) -> RayTable:

@@ -209,21 +209,28 @@ class ClassicalMethod(Method):
     def reconstruct(self, problem: Problem, *, progress: Callable[[int, int], None] | None = None,
                     monitor: MonitorCallback | None = None) -> Reconstruction:
         """Reconstruct every instant of ``problem.images`` independently, in lockstep (module docstring)."""
-        p = self.params
         projector = self.projector(problem)
         images, masks = self.fitting_data(problem, projector)
+        solved = self.solve(problem, projector, images, masks, progress=progress, monitor=monitor)
+        return Reconstruction(volumes=on_eval_grid(solved.volumes, projector, problem), history=solved.history,
+                              iterations=solved.iterations, device="cpu", info=solved.info(projector))
+
+    def solve(self, problem: Problem, projector: ShiftAddProjector, images: list[np.ndarray],
+              masks: list[np.ndarray | None], starts: list[np.ndarray] | None = None, first_iteration: int = 0,
+              progress: Callable[[int, int], None] | None = None, monitor: MonitorCallback | None = None) -> "Solved":
+        """One lockstep run over the instants from :meth:`start`'s volumes, or from ``starts`` (one volume per
+        instant on the projector's grid, copied) with :meth:`start`'s state; iterations are numbered from
+        ``first_iteration`` (0 = the start volumes) in the history and for the monitor."""
+        p = self.params
         stopping = EarlyStopping(p.patience, tolerance=p.holdout_tolerance)
         rows: list[dict[str, float]] = []
         scored: set[int] = set()
         best: list[np.ndarray] = []
 
-        def on_eval_grid(volumes: list[np.ndarray]) -> np.ndarray:
-            return np.stack([resample(v, projector.grid, problem.eval_grid) for v in volumes])
-
         def report(iteration: int, volumes: list[np.ndarray]) -> None:
             if monitor is not None:
                 scored.add(iteration)
-                monitor(iteration, lambda: on_eval_grid(volumes))
+                monitor(first_iteration + iteration, lambda: on_eval_grid(volumes, projector, problem))
 
         def record(iteration: int, volumes: list[np.ndarray], wall_s: float) -> None:
             """History rows; the held-out error of the mean over instants picks the best iterate."""
@@ -231,7 +238,7 @@ class ClassicalMethod(Method):
             for instant, (volume, b, mask) in enumerate(zip(volumes, images, masks)):
                 projection = projector.forward(volume)
                 errors.append(heldout_error(projection, b, mask) if mask is not None else math.nan)
-                rows.append({"instant": instant, "iteration": iteration, "wall_s": wall_s,
+                rows.append({"instant": instant, "iteration": first_iteration + iteration, "wall_s": wall_s,
                              "residual": _relative_residual(projection, b), "heldout_error": errors[-1]})
             if masks[0] is not None and stopping.update(iteration, float(np.mean(errors))):
                 if not best:  # one buffer per instant, refilled at every new best (iterates change in place)
@@ -243,6 +250,8 @@ class ClassicalMethod(Method):
         keeps = [None if m is None else (~m).astype(np.float32) for m in masks]
         started = [self.start(projector, b, k) for b, k in zip(images, keeps)]
         volumes, states = [v for v, _ in started], [s for _, s in started]
+        if starts is not None:
+            volumes = [np.array(v, dtype=np.float32) for v in starts]
         wall_s = time.perf_counter() - tic
         record(0, volumes, wall_s)
         report(0, volumes)
@@ -269,18 +278,40 @@ class ClassicalMethod(Method):
         chosen = stopping.best_iteration
         if chosen not in scored:  # the returned iterate, scored at its own iteration
             report(chosen, best)
-        return Reconstruction(
-            volumes=on_eval_grid(best),
-            history=pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual", "heldout_error"]),
-            iterations=iteration,
-            device="cpu",
-            info={
-                "recon_shape": list(projector.shape),
-                "recon_spacing_um": list(projector.grid.spacing_um),
-                "psf_sigma_px": projector.psf_sigma_px,
-                "stopped_by_time_budget": out_of_time,
-                "stopped_by_heldout_pixels": iteration < p.iterations and not out_of_time,
-                "best_iteration": chosen,
-                "heldout_error": stopping.best_error if masks[0] is not None else math.nan,
-            },
-        )
+        history = pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual", "heldout_error"])
+        return Solved(best, history, iteration, p.iterations, chosen,
+                      stopping.best_error if masks[0] is not None else math.nan, out_of_time, first_iteration)
+
+
+def on_eval_grid(volumes: list[np.ndarray], projector: ShiftAddProjector, problem: Problem) -> np.ndarray:
+    """Volumes on the projector's grid resampled to the eval grid: (instants, nz, ny, nx) float32."""
+    return np.stack([resample(v, projector.grid, problem.eval_grid) for v in volumes])
+
+
+@dataclass
+class Solved:
+    """What one lockstep run of :meth:`ClassicalMethod.solve` returns: the chosen iterate of every instant (on
+    the projector's grid), the history, iterations run and the most allowed, the chosen one (counted from the
+    run's start), its mean held-out error (NaN without held-out pixels), whether the time budget stopped it, the
+    first iteration's number."""
+
+    volumes: list[np.ndarray]
+    history: pd.DataFrame
+    iterations: int
+    max_iterations: int
+    best_iteration: int
+    heldout_error: float
+    out_of_time: bool
+    first_iteration: int = 0
+
+    def info(self, projector: ShiftAddProjector) -> dict[str, Any]:
+        """The ``Reconstruction.info`` of a classical method that ran this once."""
+        return {
+            "recon_shape": list(projector.shape),
+            "recon_spacing_um": list(projector.grid.spacing_um),
+            "psf_sigma_px": projector.psf_sigma_px,
+            "stopped_by_time_budget": self.out_of_time,
+            "stopped_by_heldout_pixels": self.iterations < self.max_iterations and not self.out_of_time,
+            "best_iteration": self.best_iteration,
+            "heldout_error": self.heldout_error,
+        }

@@ -48,11 +48,8 @@ from bench.recon.projector import ShiftAddProjector
 
 @dataclass(frozen=True)
 class HeldOutParams(ClassicalParams):
-    """The classical settings, held-out rule included; ``iterations`` is the most a candidate may run."""
-
-    holdout_tolerance: float = 0.0
-    """Relative held-out error within which a later iterate counts as the best (0: the lowest error's iterate,
-    which every figure of docs/methods.md used; the classical methods take 0.01)."""
+    """The classical settings, held-out rule (and its 1 % tolerance) included; ``iterations`` is the most a
+    candidate may run."""
 
 
 class Solver(Protocol):

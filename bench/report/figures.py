@@ -15,7 +15,7 @@ import hashlib
 import io
 import math
 import textwrap
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Collection, Mapping, Sequence
 
 import numpy as np
@@ -317,6 +317,17 @@ class Point:
     baseline: bool
     wall_s: float
     values: Mapping[str, float]
+    intervals: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    """(low, high) of a value's 95 % interval over repetitions by column name (time included), drawn as an
+    error bar where finite."""
+
+
+def _error_bar(value: float, interval: tuple[float, float] | None) -> np.ndarray | None:
+    """The (2, 1) distances below and above ``value`` of a finite ``interval`` around it, else None."""
+    if interval is None or not all(math.isfinite(v) for v in interval):
+        return None
+    low, high = interval
+    return np.array([[max(value - low, 0.0)], [max(high - value, 0.0)]])
 
 
 def time_quality(points: Sequence[Point], time_column: Column, columns: Sequence[Column]) -> bytes:
@@ -334,6 +345,11 @@ def time_quality(points: Sequence[Point], time_column: Column, columns: Sequence
         for p in shown:
             ax.scatter(p.wall_s, p.values[column.name], s=60, marker=markers[p.dataset], linewidths=1.6,
                        facecolors="none" if p.baseline else p.colour, edgecolors=p.colour, zorder=3)
+            xerr = _error_bar(p.wall_s, p.intervals.get(time_column.name))
+            yerr = _error_bar(p.values[column.name], p.intervals.get(column.name))
+            if xerr is not None or yerr is not None:
+                ax.errorbar(p.wall_s, p.values[column.name], xerr=xerr, yerr=yerr, fmt="none", ecolor=p.colour,
+                            elinewidth=1.0, capsize=2.5, zorder=2)
             if len(points) <= LABELLED_POINTS:
                 ax.annotate(p.label, (p.wall_s, p.values[column.name]), xytext=(5, 4), textcoords="offset points",
                             fontsize=7, color=p.colour)

@@ -26,6 +26,8 @@ tr.failed td{color:#a00}tr.baseline td{background:#f3f3f5;color:#555}
 td.floor{background:#fde0dc}td.busy{color:#777;font-style:italic;white-space:nowrap}
 .flag{color:#b00;font-weight:bold;margin-left:.25em}
 .tag{font-size:.8em;color:#666;margin-left:.3em}
+.interval{font-size:.85em;color:#555;white-space:nowrap}
+.tie{font-weight:bold;margin-left:.2em}
 .note{background:#fff8e0;border-left:4px solid #e0b000;padding:.4em .8em;margin:.6em 0}
 img{max-width:100%;height:auto;display:block;margin:.4em 0}
 code,pre{font-family:ui-monospace,Menlo,Consolas,monospace;font-size:.85em}

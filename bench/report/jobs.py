@@ -38,6 +38,14 @@ class JobView:
     labels: dict[str, Any]
     label: str = ""
     colour: str = "C0"
+    group: str = ""
+    """The label without the repetition: the leaderboard's row, shared by a job's repetitions."""
+
+    @property
+    def repeat(self) -> int:
+        """The job's repetition in its run (0 for runs without repetitions)."""
+        value = self.value("repeat")
+        return int(value) if finite(value) else 0
 
     @property
     def ok(self) -> bool:
@@ -127,8 +135,8 @@ def value_order(key: str, all_views: int | None) -> Callable[[Any], tuple]:
 
 
 def load_jobs(run: StoredRun, table: pd.DataFrame) -> list[JobView]:
-    """The run's jobs, ordered by method and swept values, each with a unique label and its method's colour
-    (a shade of it per label when a method has several)."""
+    """The run's jobs, ordered by method, swept values and repetition, each with a unique label (``r1``, ``r2``
+    after a repetition's) and its method's colour (a shade of it per study point when a method has several)."""
     jobs = []
     for key, rows in table.groupby("job_key", sort=False):
         first = rows.iloc[0]
@@ -139,12 +147,14 @@ def load_jobs(run: StoredRun, table: pd.DataFrame) -> list[JobView]:
 
     def order(job: JobView) -> tuple:
         all_views = len(run.view_numbers) if run.view_numbers is not None else None
-        return (job.dataset, job.method, *(value_order(k, all_views)(v) for k, v in job.labels.items()), job.key)
+        return (job.dataset, job.method, *(value_order(k, all_views)(v) for k, v in job.labels.items()), job.repeat,
+                job.key)
 
     jobs.sort(key=order)
     seen: dict[tuple[str, str], int] = {}
     for job in jobs:
-        job.label = job_label(job.method, job.labels)
+        job.group = job_label(job.method, job.labels)
+        job.label = job.group + (f" r{job.repeat}" if job.repeat else "")
         count = seen.get((job.dataset, job.label), 0)
         seen[(job.dataset, job.label)] = count + 1
         if count:
@@ -152,9 +162,9 @@ def load_jobs(run: StoredRun, table: pd.DataFrame) -> list[JobView]:
     variants: dict[str, list[str]] = {}
     for job in jobs:
         variants.setdefault(job.method, [])
-        if job.label not in variants[job.method]:
-            variants[job.method].append(job.label)
-    for job in jobs:
+        if job.group not in variants[job.method]:
+            variants[job.method].append(job.group)
+    for job in jobs:  # the repetitions of a point share its colour
         labels = variants[job.method]
-        job.colour = figures.variant_colour(figures.method_colour(job.method), labels.index(job.label), len(labels))
+        job.colour = figures.variant_colour(figures.method_colour(job.method), labels.index(job.group), len(labels))
     return jobs

@@ -8,6 +8,8 @@ optical axis, hide its failure at t₁); per-pair and per-job columns have one
 value a job. "Best" is among the real methods; the baselines are the floor. Baseline methods
 (``Method.baseline``) are the floor: a real method that does not beat the best
 baseline of its dataset on a headline column is flagged for that column.
+With repetitions (a ``repeat`` column, ``--repeat N``) a row holds the median over them, and its cells the
+95 % bootstrap interval and a tie mark (:mod:`bench.report.summary`).
 """
 
 from __future__ import annotations
@@ -16,15 +18,19 @@ import json
 import math
 import textwrap
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pandas as pd
 
 from bench.core.columns import Column
+from bench.report.summary import summarise
+from bench.scoring.intervals import MEANINGFUL, MIN_INTERVAL
 
 
 TERMINAL_COLUMNS = 100  # characters: the width the terminal leaderboard reads at
 BASELINE_MARK = "°"
+TIE_MARK = "="  # a real method whose rank below the best is not significant (bench.scoring.intervals.tied)
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,23 @@ class Leaderboard:
 
     frame: pd.DataFrame
     columns: tuple[Column, ...]
+    summary: pd.DataFrame | None = None
+    """Per dataset × method × column: median, interval, rank, ``p_best``, ``tie`` (:mod:`bench.report.summary`);
+    None without repetitions."""
+
+    @property
+    def repeats(self) -> int:
+        """The most repetitions of any (dataset, method)."""
+        return int(self.frame["repeats"].max()) if "repeats" in self.frame and len(self.frame) else 1
+
+    @cached_property
+    def _by_key(self) -> dict[tuple[str, str, str], dict]:
+        records = self.summary.to_dict("records") if self.summary is not None else []
+        return {(str(r["dataset"]), str(r["method"]), str(r["column"])): r for r in records}
+
+    def stats(self, dataset: str, method: str, column: Column) -> dict:
+        """The summary row of ``method`` on ``dataset`` for ``column`` ({} without one)."""
+        return self._by_key.get((str(dataset), str(method), column.name), {})
 
     def best(self, dataset: str, column: Column) -> str | None:
         """The method with the best finite value of ``column`` on ``dataset`` (None when no direction or no
@@ -77,8 +100,24 @@ def _worst(values: pd.Series, column: Column) -> float:
     return float(values.max() if column.better == "lower" else values.mean())
 
 
+def _repetitions(ok: pd.DataFrame, columns: tuple[Column, ...]) -> pd.DataFrame:
+    """One row per (dataset, method, repetition): each column's value of that job (per-instant columns at its
+    worst instant)."""
+    rows = []
+    for (dataset, method, repeat), group in ok.groupby(["dataset", "method", "repeat"], sort=False):
+        row = {"dataset": dataset, "method": method, "baseline": bool(group["baseline"].iloc[0]),
+               "repeat": int(repeat)}
+        for column in columns:
+            values = pd.to_numeric(group[column.name], errors="coerce")
+            row[column.name] = _worst(values, column) if column.scope == "instant" else float(values.iloc[0])
+        rows.append(row)
+    return pd.DataFrame(rows, columns=["dataset", "method", "baseline", "repeat", *(c.name for c in columns)])
+
+
 def build(table: pd.DataFrame, declared: tuple[Column, ...], *, every: bool = False) -> Leaderboard:
-    """The leaderboard of the successful jobs of ``table``: its headline columns (``every``: all declared)."""
+    """The leaderboard of the successful jobs of ``table``: its headline columns (``every``: all declared), the
+    median over the repetitions (``repeat`` column; none: one) and, with several, their summary
+    (:mod:`bench.report.summary`)."""
     columns = tuple(c for c in declared if (c.headline or every) and c.name in table)
     names = [c.name for c in columns]
     if not len(table) or "status" not in table:
@@ -86,16 +125,14 @@ def build(table: pd.DataFrame, declared: tuple[Column, ...], *, every: bool = Fa
     ok = table[table["status"] == "ok"].copy()
     if "baseline" not in ok:
         ok["baseline"] = False
-    rows = []
-    for (dataset, method), group in ok.groupby(["dataset", "method"], sort=False):
-        row = {"dataset": dataset, "method": method, "baseline": bool(group["baseline"].iloc[0])}
-        for column in columns:
-            values = pd.to_numeric(group[column.name], errors="coerce")
-            row[column.name] = _worst(values, column) if column.scope == "instant" else float(values.iloc[0])
-        rows.append(row)
-    frame = pd.DataFrame(rows, columns=["dataset", "method", "baseline", *names])
+    ok["repeat"] = pd.to_numeric(ok["repeat"], errors="coerce").fillna(0) if "repeat" in ok else 0
+    repetitions = _repetitions(ok, columns)
+    frame = repetitions.groupby(["dataset", "method"], sort=False).agg(
+        {"baseline": "first", "repeat": "count", **{name: "median" for name in names}}).reset_index()
+    frame = frame.rename(columns={"repeat": "repeats"})[["dataset", "method", "baseline", *names, "repeats"]]
     frame = frame.sort_values(["dataset", "baseline", "method"], kind="stable").reset_index(drop=True)
-    return Leaderboard(frame, columns)
+    repeated = bool(len(frame)) and int(frame["repeats"].max()) > 1  # one repetition: the frame says it all
+    return Leaderboard(frame, columns, summarise(repetitions, columns) if repeated else None)
 
 
 def imaging_conditions(table: pd.DataFrame) -> dict[str, str]:
@@ -126,6 +163,41 @@ def _fitting_groups(widths: list[int]) -> list[list[int]]:
     return groups or [[0]]
 
 
+def _compact(value: float) -> str:
+    """A bound of an interval in three significant digits (whole numbers from 1000 on)."""
+    return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.3g}"
+
+
+def _interval_text(stats: dict, column: Column, wide: bool) -> str:
+    """`` [low,high]`` of a summary row with an interval ("" without one), compact unless ``wide``."""
+    low, high = stats.get("low", math.nan), stats.get("high", math.nan)
+    if not (isinstance(low, float) and isinstance(high, float) and math.isfinite(low) and math.isfinite(high)):
+        return ""
+    text = column.text if wide else _compact
+    return f" [{text(low)},{text(high)}]"
+
+
+def _repetition_notes(board: Leaderboard, shown: list[Column]) -> list[str]:
+    """The legend of the medians and intervals, and per dataset P(the best beats the second) per column."""
+    notes = [f"median of up to {board.repeats} repetitions (camera noise, calibration error and method seed "
+             f"redrawn) [95 % bootstrap interval, from {MIN_INTERVAL} repetitions]; {TIE_MARK} tied with the "
+             f"best: P(best beats it) < {MEANINGFUL:g} or the intervals overlap"]
+    summary = board.summary
+    if summary is None:
+        return notes
+    for dataset in board.frame["dataset"].unique():
+        second = summary[(summary["dataset"] == dataset) & (summary["rank"] == 2)]
+        parts = []
+        for column in shown:
+            rows = second[second["column"] == column.name]
+            best = board.best(dataset, column)
+            if len(rows) and best is not None and math.isfinite(p := float(rows["p_best"].iloc[0])):
+                parts.append(f"{column.short_label} {best}>{rows['method'].iloc[0]} {p:.2f}")
+        if parts:
+            notes.append(f"{dataset}: P(best beats second): " + "; ".join(parts))
+    return notes
+
+
 def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...], *, wide: bool = False) -> str:
     """The leaderboard as plain text, one block per dataset (``*`` marks the best real method per dataset and
     column, ``!`` a real method at or below the floor of the baselines, ``°`` a baseline), then one line per
@@ -149,9 +221,11 @@ def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...], *, wide:
         flagged = {c.name for c in board.below_floor(row["dataset"], row["method"])}
         cells = [row["method"] + (BASELINE_MARK if row["baseline"] else "")]
         for column in shown:
+            stats = board.stats(row["dataset"], row["method"], column)
             mark = "*" if best[row["dataset"], column.name] == row["method"] else ""
+            mark += TIE_MARK if stats.get("tie") in (True,) else ""  # a bool, numpy's included
             mark += "!" if column.name in flagged else ""
-            cells.append(column.text(row[column.name]) + mark)
+            cells.append(column.text(row[column.name]) + _interval_text(stats, column, wide) + mark)
         blocks.setdefault(row["dataset"], []).append(cells)
     rows = [r for dataset_rows in blocks.values() for r in dataset_rows]
     widths = [max(len(x) for x in col) for col in zip(*header, *rows)]
@@ -168,6 +242,8 @@ def leaderboard_text(table: pd.DataFrame, declared: tuple[Column, ...], *, wide:
             lines += [line(cells) for cells in dataset_rows]
     notes = [f"* best real method of the dataset; ! worse than the best baseline (the floor); {BASELINE_MARK} "
              "a baseline; per-instant columns at the worst instant"]
+    if board.repeats > 1:
+        notes += _repetition_notes(board, shown)
     if not wide:
         legend = "; ".join(f"{c.short_label} = {c.label}" for c in shown if c.short and c.short != c.label)
         notes.append((f"{legend}; " if legend else "") + "--wide shows every column")

@@ -65,6 +65,7 @@ from bench.report import html as kit
 from bench.report.agreement_section import AgreementSection
 from bench.report.content import FIGURE_NAMES, SCOPE_ORDER, best_index
 from bench.report.study_section import StudySection
+from bench.scoring.intervals import MEANINGFUL, MIN_INTERVAL
 from bench.report.jobs import JobView, finite, json_dict, load_jobs
 from bench.store.reader import StoredRun, find_run
 
@@ -98,6 +99,19 @@ def _timing(column: Column) -> bool:
     """A timing a busy machine makes doubtful: a per-job column in seconds with a better direction (wall and
     CPU time, the times to quality; not the uncharged scoring time)."""
     return column.scope == "job" and column.unit == "s" and column.better != "none"
+
+
+def _interval_html(stats: dict[str, Any], column: Column) -> str:
+    """`` [low, high]`` of a summary row with an interval, and the tie mark with P(best beats it) in its
+    tooltip; "" without an interval."""
+    low, high = stats.get("low", math.nan), stats.get("high", math.nan)
+    if not (finite(low) and finite(high)):
+        return ""
+    text = f' <span class="interval">[{kit.escape(column.text(low))}, {kit.escape(column.text(high))}]</span>'
+    if stats.get("tie") in (True,):
+        tip = f"tied with the best: P(best beats it) = {float(stats['p_best']):.2f}"
+        text += f'<span class="tie" title="{kit.escape(tip)}">{kit.escape(leaderboard.TIE_MARK)}</span>'
+    return text
 
 
 def _value_cell(job: JobView, column: Column, text: str, classes: Sequence[str]) -> kit.Cell:
@@ -268,12 +282,14 @@ class Report(AgreementSection, StudySection):
         if not self.jobs:
             return kit.section("leaderboard", anchor, title, kit.note(
                 "This run has no finished jobs yet: run it (again) to fill the report."), 2)
-        labels = {j.key: j.label for j in self.jobs}
-        board = leaderboard.build(self.table.assign(method=self.table["job_key"].map(labels)), self.columns)
+        groups = {j.key: j.group for j in self.jobs}
+        board = leaderboard.build(self.table.assign(method=self.table["job_key"].map(groups)), self.columns)
         ordered = sorted(board.columns, key=lambda c: SCOPE_ORDER.index(c.scope))
         shown = [c for c in ordered if board.frame[c.name].notna().any()]
         omitted = [c.heading for c in ordered if c not in shown]
-        by_label = {(j.dataset, j.label): j for j in self.jobs}
+        by_label: dict[tuple[str, str], JobView] = {}
+        for job in self.jobs:  # a point's first repetition stands for it
+            by_label.setdefault((job.dataset, job.group), job)
         order = {key: k for k, key in enumerate(by_label)}  # the jobs' order: swept values by value
         records = sorted(board.frame.to_dict("records"),
                          key=lambda r: (r["dataset"], r["baseline"], order[(r["dataset"], r["method"])]))
@@ -284,6 +300,7 @@ class Report(AgreementSection, StudySection):
             cells = [kit.Cell(kit.escape(dataset), ("text",)), kit.Cell(_swatch(by_label[(dataset, label)]), ("text",))]
             for column in shown:
                 text, classes = kit.escape(column.text(row[column.name])), []
+                text += _interval_html(board.stats(dataset, label, column), column)
                 if board.best(dataset, column) == label:
                     classes.append("best")
                 if column.name in flagged:
@@ -298,7 +315,14 @@ class Report(AgreementSection, StudySection):
             "(baseline) are trivial reconstructions, the floor; a red cell with "
             '<span class="flag">!</span> marks a real method worse than the best baseline of its '
             "dataset on that column. Per-instant columns are taken at the job's worst instant; time and memory "
-            "are per job.</p>")
+            "are per job.</p>"
+            "<p>The verdict rests on two columns: the velocity RMS error, the quantity MTV measures, and the "
+            "NRMSE inside the beamlet mask, the intensity where the tags are; the figure below plots both "
+            "against time. The mask SSIM rewards a smooth volume as much as a right one (under noise a z-smear "
+            "can outscore RLD on it), and the ghost fraction and axial length error describe the limited-angle "
+            "smear: they explain a ranking, they do not make it.</p>")
+        if board.repeats > 1:
+            parts.append(self._repetitions(board, shown))
         if omitted:
             parts.append(kit.note(f"Undefined for every job of this run, so not shown: {', '.join(omitted)}."))
         n_failed = sum(not j.ok for j in self.jobs)
@@ -315,6 +339,32 @@ class Report(AgreementSection, StudySection):
         parts.append(self._time_quality(records, board, by_label))
         return kit.section("leaderboard", anchor, title, "".join(parts), 2)
 
+    def _repetitions(self, board: leaderboard.Leaderboard, shown: list[Column]) -> str:
+        """What the medians and intervals are, and per dataset and column P(the best beats the second)."""
+        rows = []
+        summary = board.summary if board.summary is not None else pd.DataFrame(columns=["dataset", "rank"])
+        for (dataset, column_name), second in summary[summary["rank"] == 2].groupby(["dataset", "column"],
+                                                                                     sort=False):
+            column = next((c for c in shown if c.name == column_name), None)
+            best = board.best(str(dataset), column) if column is not None else None
+            if best is None:
+                continue
+            row = second.iloc[0]
+            verdict = "tie" if row["tie"] in (True,) else "significant" if row["tie"] in (False,) else "–"
+            rows.append(("", [kit.Cell(kit.escape(dataset), ("text",)), kit.Cell(kit.escape(column.heading), ("text",)),
+                              kit.Cell(kit.escape(best), ("text",)), kit.Cell(kit.escape(row["method"]), ("text",)),
+                              kit.Cell(kit.escape(f"{float(row['p_best']):.2f}")),
+                              kit.Cell(kit.escape(verdict), ("text",))]))
+        caption = (f"<p>Each value is the median of up to {board.repeats} repetitions (each redraws the camera "
+                   "noise, the calibration error and the method's seed), with its 95 % percentile bootstrap "
+                   f"interval in brackets (from {MIN_INTERVAL} repetitions). A method marked "
+                   f"{kit.escape(leaderboard.TIE_MARK)} ties with the best: the probability that a repetition of "
+                   f"the best beats one of its own is below {MEANINGFUL:g}, or their intervals overlap. The plots "
+                   "show the medians with the intervals as error bars; the figures per dataset show the first "
+                   "repetition, the tables every one.</p>")
+        table = kit.table(["dataset", "column", "best", "second", "P(best beats second)", "verdict"], rows) if rows else ""
+        return caption + table
+
     def _time_quality(self, records: list[dict[str, Any]], board: leaderboard.Leaderboard,
                       by_label: dict[tuple[str, str], JobView]) -> str:
         """Wall time against the :data:`FIGURE_NAMES` quality columns, one point per leaderboard row."""
@@ -328,9 +378,14 @@ class Report(AgreementSection, StudySection):
             return kit.section("timequality", anchor, title, kit.note(
                 f"The run does not record {', '.join((FIGURE_NAMES.wall_time, *FIGURE_NAMES.quality))} as "
                 "headline columns with values: the time-against-quality figure is omitted."))
+        def bounds(row: dict[str, Any], column: Column) -> tuple[float, float]:
+            stats = board.stats(row["dataset"], row["method"], column)
+            return float(stats.get("low", math.nan)), float(stats.get("high", math.nan))
+
         points = [figures.Point(row["method"], row["dataset"], by_label[(row["dataset"], row["method"])].colour,
                                 bool(row["baseline"]), float(row[time_column.name]),
-                                {c.name: float(row[c.name]) for c in quality})
+                                {c.name: float(row[c.name]) for c in quality},
+                                {c.name: bounds(row, c) for c in (time_column, *quality)})
                   for row in records]
         alt = f"Time against quality: {time_column.label} against " + " and ".join(c.label for c in quality)
         caption = ("<p>One point per method and dataset (values of the leaderboard): colour per method, marker per "
@@ -395,11 +450,11 @@ class Report(AgreementSection, StudySection):
 
     def _figure_jobs(self, jobs: list[JobView], instant: int | None,
                      stored: Callable[[JobView], bool] | None = None) -> tuple[list[JobView], str]:
-        """The successful jobs with what a figure draws (default: a stored reconstruction at ``instant``), at
-        most :data:`MAX_FIGURE_JOBS` (ranked by :attr:`ranking` at ``instant``, None: at its first instant
+        """The successful jobs of the first repetition with what a figure draws (default: a stored
+        reconstruction at ``instant``), at most :data:`MAX_FIGURE_JOBS` (ranked by :attr:`ranking` at ``instant``, None: at its first instant
         with a value; shown in the jobs' order), and a note."""
         has = stored or (lambda j: j.stored.volume("recon", instant) is not None)
-        candidates = [j for j in jobs if j.ok and has(j)]
+        candidates = [j for j in jobs if j.ok and has(j) and j.repeat == 0]  # a repetition: the same method
         column = self.ranking
         if len(candidates) <= MAX_FIGURE_JOBS or column is None:
             return candidates[:MAX_FIGURE_JOBS], ""

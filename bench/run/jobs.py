@@ -38,6 +38,7 @@ from bench.core.errors import BenchError
 from bench.run.warm_up import warm_up
 from bench.core.progress import note, progress_bar
 from bench.scoring.evaluation import Evaluator, Monitor, check_volumes
+from bench.core.motion import check_displacement
 from bench.core.params import params_dict
 from bench.core.problem import Problem, Reconstruction
 from bench.scoring.profiles import PROFILE_NORMALISATION, beamlet_profiles
@@ -133,12 +134,14 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
             if not isinstance(recon, Reconstruction):
                 raise ValueError(f"reconstruct() returned {type(recon).__name__}, not a bench.core.problem.Reconstruction")
             check_volumes(recon.volumes, problem)
+            if recon.displacement_um is not None:
+                check_displacement(recon.displacement_um, problem.n_instants, problem.eval_grid, job.method.name)
         except Exception as exc:
             error, trace = f"{type(exc).__name__}: {exc}", traceback.format_exc()
         wall_s, cpu_s = monitor.elapsed()
     ok = not error
     if ok:
-        scores = monitor.final(recon.iterations, recon.volumes)
+        scores = monitor.final(recon.iterations, recon.volumes, recon.displacement_um)
         values = scores.per_instant
         tables = {**scores.tables, "history": monitor.history(recon.history),
                   "profiles": _profiles(recon.volumes, problem, truth, evaluator)}
@@ -181,6 +184,7 @@ def store_job(cache: ResultStore, plan: "Plan", job: "Job", problem: Problem, tr
     cache.write_artifacts(
         job.key,
         volumes=result.recon.volumes if result.recon is not None else None,
+        displacement_um=result.recon.displacement_um if result.recon is not None else None,
         truth=truth.volumes,
         grid=problem.eval_grid,
         times_s=problem.times_s,
@@ -210,6 +214,12 @@ def store_job(cache: ResultStore, plan: "Plan", job: "Job", problem: Problem, tr
     ]
     cache.write_part(job.key, rows)
     return result
+
+
+def repetition_columns(job: "Job") -> dict[str, Any]:
+    """The run columns of a job's repetition: ``repeat`` (0, 1, ...) and ``seeds`` (the ``--set`` lines of the
+    seeds it used, :mod:`bench.run.repetition`)."""
+    return {"repeat": job.repeat, "seeds": job.seeds}
 
 
 def run_columns(plan: "Plan", extra: Mapping[str, Any]) -> dict[str, Any]:

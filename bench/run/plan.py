@@ -19,7 +19,7 @@ import hashlib
 import inspect
 import json
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -28,6 +28,7 @@ from bench.core.errors import BenchError, ParameterError
 from bench.core.files import file_hash
 from bench.core.geometry import FIMicGeometry, parse_views
 from bench.core.params import make_params, params_dict, parse_assignments
+from bench.run import repetition
 from bench.simulation.presets import with_preset
 from bench.store.recording import recording_plugin, recordings
 
@@ -110,6 +111,15 @@ class Choice:
         """``<name>-<hash of params>``: names a dataset's build."""
         return f"{_safe(self.name)}-{digest(self.params_dict)}"
 
+    def reseeded(self, names: tuple[str, ...], repeat: int) -> "Choice":
+        """This choice in repetition ``repeat`` (:mod:`bench.run.repetition`): its seeds among ``names`` moved,
+        and kept as overrides so a worker resolves the same parameters; itself for repetition 0."""
+        seeds = repetition.reseeded(self.params, names, repeat)
+        if not seeds:
+            return self
+        return Choice(self.cls, replace(self.params, **seeds),
+                      {**self.overrides, **{k: str(v) for k, v in seeds.items()}})
+
 
 @dataclass(frozen=True)
 class Job:
@@ -121,6 +131,15 @@ class Job:
     binning: int
     metrics: tuple[Choice, ...]
     calibration_hash: str
+    repeat: int = 0
+    """The repetition (0, 1, ...) of its run: not part of the key, which the repetition's seeds change."""
+
+    @property
+    def seeds(self) -> str:
+        """The ``--set`` lines of the seeds this job used (dataset noise and calibration, the method's)."""
+        return " ".join([
+            *repetition.seed_assignments(self.dataset.name, self.dataset.params, repetition.DATASET_SEEDS),
+            *repetition.seed_assignments(self.method.name, self.method.params, repetition.METHOD_SEEDS)])
 
     @property
     def device(self) -> str:
@@ -164,6 +183,8 @@ class Plan:
     calibration: str = ""
     """The calibration file rendering the datasets and handed to the methods ("": thesis Table 2.1)."""
     calibration_hash: str = ""
+    repeat: int = 1
+    """Repetitions of every job (:mod:`bench.run.repetition`); 1: each job once."""
 
     @property
     def view_numbers(self) -> list[int]:
@@ -186,6 +207,7 @@ class Plan:
             "binning": self.binning,
             "calibration": self.calibration_hash,
             "code": sorted(job.code_version for job in self.jobs()),
+            **({"repeat": self.repeat} if self.repeat > 1 else {}),  # a single run keeps its run id
         }
 
     @property
@@ -193,9 +215,14 @@ class Plan:
         return f"{self.profile}-{digest(self.inputs())}"
 
     def jobs(self) -> list[Job]:
-        """Dataset-major, so each dataset's problem is loaded once."""
-        return [Job(m, d, self.views, self.binning, self.metrics, self.calibration_hash)
-                for d in self.datasets for m in self.methods]
+        """Repetition-major, then dataset-major, so each dataset's problem is loaded once."""
+        jobs = []
+        for r in range(self.repeat):
+            methods = [m.reseeded(repetition.METHOD_SEEDS, r) for m in self.methods]
+            datasets = [d.reseeded(repetition.DATASET_SEEDS, r) for d in self.datasets]
+            jobs += [Job(m, d, self.views, self.binning, self.metrics, self.calibration_hash, r)
+                     for d in datasets for m in methods]
+        return jobs
 
 
 # --------------------------------------------------------------------- planning
@@ -277,6 +304,7 @@ def make_plan(
     calibration: Path | None = None,
     data_root: Path | None = None,
     imaging: str | None = None,
+    repeat: int = 1,
 ) -> Plan:
     """Resolve names and parameters; every metric of ``registry`` is computed.
 
@@ -286,10 +314,13 @@ def make_plan(
     gives one. ``calibration`` is a calibration CSV (None: thesis Table
     2.1); ``views`` must be used lenses of it, each once. ``imaging`` is the
     imaging preset of every dataset with one whose overrides choose none
-    (None: the plug-ins' defaults). Raises
-    :class:`BenchError` for unknown names, bad views or calibration and
-    :class:`ParameterError` for bad overrides.
+    (None: the plug-ins' defaults). ``repeat`` runs every job that many times,
+    each repetition with its own seeds (:mod:`bench.run.repetition`). Raises
+    :class:`BenchError` for unknown names, bad views, calibration or
+    repetitions (a recording cannot be repeated) and :class:`ParameterError`
+    for bad overrides.
     """
+    repetition.check_repeat(repeat)
     geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else FIMicGeometry.default()
     geometry.subset(views)
     selected = {"methods": _names(methods, "methods", registry), "datasets": _names(datasets, "datasets", registry)}
@@ -314,13 +345,17 @@ def make_plan(
     _check_method_views(method_choices, geometry.subset(views))
     problem_values = {**PROBLEM_PROFILES.get(profile, {}), **routed.get(PROBLEM, {})}
     problem = make_params(ProblemParams, problem_values, owner=PROBLEM)
+    dataset_choices = choices("datasets", selected["datasets"])
+    for choice in dataset_choices:
+        repetition.check_repeatable(choice.name, choice.params, repeat)
     return Plan(
         methods=method_choices,
-        datasets=choices("datasets", selected["datasets"]),
+        datasets=dataset_choices,
         metrics=choices("metrics", registry.names("metrics")),
         profile=profile,
         views=views,
         binning=problem.binning,
         calibration=str(Path(calibration).resolve()) if calibration is not None else "",
         calibration_hash=file_hash(Path(calibration)) if calibration is not None else "",
+        repeat=repeat,
     )

@@ -4,7 +4,9 @@
 run after a hash of its inputs and runs each job not yet stored: repeating a command computes nothing, a job
 any earlier run under the same results folder computed is reused (the job
 cache, :mod:`bench.store.results`), an interrupted run resumes with the first
-unfinished job, and a job stored as failed is tried again.
+unfinished job, and a job stored as failed is tried again. ``--repeat N`` runs
+every job N times with redrawn seeds (:mod:`bench.run.repetition`); the run
+folder's ``summary.csv`` holds the medians and intervals (:mod:`bench.report.summary`).
 """
 
 from __future__ import annotations
@@ -23,13 +25,22 @@ from bench.core.columns import Column
 from bench.core.errors import BenchError
 from bench.core.files import writable_dir
 from bench.core.geometry import parse_views
-from bench.run.jobs import Pending, check_workers, execute_jobs
+from bench.run.jobs import Pending, check_workers, execute_jobs, repetition_columns
 from bench.run.plan import Plan, make_plan
-from bench.report.leaderboard import leaderboard_text
+from bench.report.leaderboard import build, leaderboard_text
+from bench.report.summary import SUMMARY_FILE
 from bench.store.reader import StoredRun
 from bench.store.results import ResultStore, job_cache
 
 # --------------------------------------------------------------------- a run
+def write_summary(store: ResultStore, table: pd.DataFrame) -> Path | None:
+    """Write the summary of the headline columns of ``table`` over its repetitions (:mod:`bench.report.summary`)
+    into the run folder of ``store`` as :data:`bench.report.summary.SUMMARY_FILE`; its path (None, and no
+    file, without repetitions: the leaderboard holds every value)."""
+    summary = build(table, store.read_columns()).summary
+    return store.write_run_table(SUMMARY_FILE, summary) if summary is not None else None
+
+
 @dataclass
 class RunOutcome:
     """What :func:`run` did: the run folder, the job keys computed here, reused from the job cache (computed
@@ -70,7 +81,7 @@ def run(
     store = ResultStore.open(out / plan.run_id, inputs=plan.inputs(), view_numbers=plan.view_numbers)
     all_jobs = plan.jobs()
     skipped = [job.key for job in all_jobs if store.job_status(job.key) == "ok"]
-    pending = [Pending(plan, job) for job in all_jobs if job.key not in skipped]
+    pending = [Pending(plan, job, repetition_columns(job)) for job in all_jobs if job.key not in skipped]
     computed: list[str] = []
     reused: list[str] = []
     with progress_bar(total=len(all_jobs), initial=len(skipped), desc="jobs", unit="job", enabled=progress,
@@ -86,7 +97,9 @@ def run(
     keys = [job.key for job in all_jobs]
     table = table[table["job_key"].isin(keys)].reset_index(drop=True) if len(table) else table
     if len(table):
-        write_agreement(store.run_dir, table)
+        first = table["repeat"] == 0 if "repeat" in table else slice(None)
+        write_agreement(store.run_dir, table[first])  # the methods compared on one realisation of the noise
+        write_summary(store, table)
     return RunOutcome(store.run_dir, results_path, computed, skipped, table, store.read_columns(), reused)
 
 
@@ -107,6 +120,7 @@ def cli_run(args: argparse.Namespace) -> tuple[int, Path]:
         calibration=args.calibration,
         data_root=args.data,
         imaging=args.imaging,
+        repeat=args.repeat,
     )
     outcome = run(plan, out=args.out, data_root=args.data, progress=not args.quiet,
                   workers=workers)

@@ -9,6 +9,7 @@ A study file (see ``studies/``) holds::
     metric = "ssim"                 # value shown in the study table
     instant = 1                     # instant shown in the table (thesis studies use t = 0.1 s)
     rows = "hash.levels"            # table rows; optional "columns" for a 2-D table
+    repeat = 3                      # optional: every point 3 times with redrawn seeds (bench.run.repetition)
 
     [fixed]                         # overrides shared by every point
     "hash.iterations" = 4000
@@ -40,7 +41,7 @@ from bench.core.errors import BenchError
 from bench.core.geometry import FIMicGeometry, parse_views
 
 TOP_LEVEL_KEYS = {"title", "methods", "datasets", "mode", "metric", "instant", "rows", "columns",
-                  "fixed", "grid", "description"}
+                  "fixed", "grid", "description", "repeat"}
 MODES = ("grid", "one_at_a_time")
 PROBLEM = "problem"
 
@@ -85,6 +86,8 @@ class Study:
     fixed: dict[str, Any]
     grid: dict[str, list[Any]]
     path: Path
+    repeat: int = 1
+    """Repetitions of every point (:mod:`bench.run.repetition`)."""
 
     def error(self, text: str) -> StudyError:
         return StudyError(f"study file {self.path}: {text}")
@@ -195,6 +198,9 @@ def load_study(path: str | Path) -> Study:
         if key is not None and key not in grid:
             raise StudyError(f"study file {path}: {option} = {key!r} is not a key of [grid]; choose one of "
                              f"{', '.join(repr(k) for k in grid)}")
+    repeat = data.get("repeat", 1)
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+        raise StudyError(f"study file {path}: repeat = {repeat!r} must be a whole number ≥ 1 of repetitions")
     if columns is not None and columns == rows:
         raise StudyError(f"study file {path}: rows and columns are both {rows!r}; give columns another key")
     return Study(
@@ -210,4 +216,5 @@ def load_study(path: str | Path) -> Study:
         fixed=dict(fixed),
         grid={k: list(v) for k, v in grid.items()},
         path=path,
+        repeat=repeat,
     )

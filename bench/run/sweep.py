@@ -28,7 +28,9 @@ from bench.core.columns import ENGINE_COLUMNS
 from bench.core.errors import BenchError
 from bench.core.files import writable_dir
 from bench.core.geometry import FIMicGeometry, parse_views
-from bench.run.jobs import Pending, check_workers, execute_jobs, metric_instances
+from bench.run.jobs import Pending, check_workers, execute_jobs, metric_instances, repetition_columns
+from bench.run.runner import write_summary
+from bench.report.jobs import job_label
 from bench.store.results import ResultStore, job_cache
 from bench.run.study import Study, dataset_instants, load_study
 
@@ -39,7 +41,7 @@ def _assignments(overrides: dict[str, Any]) -> tuple[str, ...]:
 
 @dataclass(frozen=True)
 class PlannedPoint:
-    """A study point resolved into a runner plan and its single job."""
+    """A study point resolved into a runner plan and one of its jobs (one per repetition)."""
 
     plan: Plan
     job: Job
@@ -59,14 +61,14 @@ def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_regi
         assignments = _assignments(point.overrides)
         try:
             plan = make_plan(registry, methods=point.method, datasets=point.dataset, profile=profile,
-                                    assignments=list(assignments), views=point.views, device=device,
-                                    calibration=calibration, imaging=imaging, data_root=data_root)
+                             assignments=list(assignments), views=point.views, device=device,
+                             calibration=calibration, imaging=imaging, data_root=data_root, repeat=study.repeat)
         except BenchError as exc:
             raise study.error(f"point {point.method} on {point.dataset} {point.labels}: {exc}") from None
         instants = dataset_instants(plan.datasets[0].params)
         if instants is not None:
             study.check_instant(point.dataset, instants)
-        planned.append(PlannedPoint(plan, plan.jobs()[0], assignments, point.labels))
+        planned += [PlannedPoint(plan, job, assignments, point.labels) for job in plan.jobs()]
     if not planned:
         raise study.error("expands to no points")
     declared = {c.name for m in metric_instances(planned[0].plan) for c in m.columns()}
@@ -80,7 +82,8 @@ def sweep_id(study: Study, profile: str, planned: list[PlannedPoint]) -> str:
 
 
 def study_table(study: Study, table: pd.DataFrame) -> pd.DataFrame:
-    """The study's metric at its instant: rows × columns of the swept labels, one column per method."""
+    """The study's metric at its instant: rows × columns of the swept labels, one column per method (the median
+    over a point's repetitions)."""
     if not len(table) or study.metric not in table:
         return pd.DataFrame()
     ok = table[(table["status"] == "ok") & (table["instant"] == study.instant)].copy()
@@ -93,7 +96,7 @@ def study_table(study: Study, table: pd.DataFrame) -> pd.DataFrame:
         index = ["n_views", *index]
     if not index:
         return ok[["method", study.metric]]
-    table = ok.pivot_table(index=index, columns="method", values=[study.metric, "wall_s"], aggfunc="mean", sort=False)
+    table = ok.pivot_table(index=index, columns="method", values=[study.metric, "wall_s"], aggfunc="median", sort=False)
     return table.sort_index(key=lambda values: values.map(_swept_order))
 
 
@@ -118,7 +121,8 @@ def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
                              view_numbers=planned[0].plan.view_numbers if planned else None)
     pending = [
         Pending(point.plan, point.job, {"run_id": run_dir.name, "study": study.name, "study_title": study.title,
-                                        "study_labels": json.dumps(point.labels, sort_keys=True)})
+                                        "study_labels": json.dumps(point.labels, sort_keys=True),
+                                        **repetition_columns(point.job)})
         for point in planned if store.job_status(point.job.key) != "ok"
     ]
     skipped = len(planned) - len(pending)
@@ -136,6 +140,9 @@ def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
                      progress=not args.quiet, on_done=done)
     results_path = store.rebuild()
     table = store.read()
+    if len(table):  # one summary row per study point: its method and swept values
+        points = [job_label(m, json.loads(labels)) for m, labels in zip(table["method"], table["study_labels"])]
+        write_summary(store, table.assign(method=points))
     print(f"sweep {run_dir.name}: {len(computed)} job(s) computed, {len(pending) - len(computed)} reused from "
           f"earlier runs, {skipped} already stored")
     print(f"{study.title}: {study.metric} at instant {study.instant}")

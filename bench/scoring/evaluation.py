@@ -30,7 +30,7 @@ from bench.core.errors import ParameterError
 from bench.scoring.normalise import normalise_pair
 from bench.core.plugins import Volumes
 from bench.core.problem import Problem
-from bench.scoring.quality import SSIM_SIGMA, ssim_map
+from bench.scoring.quality import SSIM_SIGMA, background, ssim_map
 from bench.core.truth import Truth
 
 
@@ -66,8 +66,11 @@ class Scoring:
     problem: Problem
     truth: Truth
     volumes: np.ndarray
+    displacement_um: np.ndarray | None = None
+    """The method's own displacement field of the stack (``Reconstruction.displacement_um``), None without one."""
     _pairs: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
     _maps: dict[tuple[int, str, float], np.ndarray | None] = field(default_factory=dict, repr=False)
+    _backgrounds: dict[int, tuple[float, float]] = field(default_factory=dict, repr=False)
     floors: dict[Any, tuple[dict[str, float], pd.DataFrame]] = field(default_factory=dict, repr=False)
     """The truth's own scores of the pair metrics (the estimator's floor), by metric: they depend on the truth
     alone, so an :class:`Evaluator` shares this dict between the stacks it scores."""
@@ -94,6 +97,12 @@ class Scoring:
     def mask(self, instant: int) -> np.ndarray:
         """The truth's beamlet mask of ``instant`` (:meth:`Truth.beamlet_mask`)."""
         return self.truth.beamlet_mask(instant, self.grid)
+
+    def background(self, instant: int) -> tuple[float, float]:
+        """:func:`bench.scoring.quality.background` of the raw volume outside the mask, computed once per scoring."""
+        if instant not in self._backgrounds:
+            self._backgrounds[instant] = background(self.volumes[instant], self.mask(instant))
+        return self._backgrounds[instant]
 
 
 def over_pairs_with_floor(volumes: np.ndarray, scoring: Scoring,
@@ -194,9 +203,10 @@ class Evaluator:
             self._skip(metric, f"{type(exc).__name__}: {exc}")
             return None
 
-    def score(self, volumes: np.ndarray) -> Scores:
-        """Every metric's values on ``volumes`` (instants, nz, ny, nx)."""
-        scoring = Scoring(self.problem, self.truth, volumes, floors=self._floors)
+    def score(self, volumes: np.ndarray, displacement_um: np.ndarray | None = None) -> Scores:
+        """Every metric's values on ``volumes`` (instants, nz, ny, nx) and, where the method reports one, its
+        displacement field (``Reconstruction.displacement_um``, already checked)."""
+        scoring = Scoring(self.problem, self.truth, volumes, displacement_um, floors=self._floors)
         per_instant: list[dict[str, float]] = [{} for _ in range(self.problem.n_instants)]
         tables: dict[str, pd.DataFrame] = {}
         for metric in list(self.metrics):
@@ -272,17 +282,20 @@ class Monitor:
         self._scored[_digest(stack)] = (iteration, scores)
         return scores
 
-    def final(self, iteration: int, volumes: np.ndarray) -> Scores:
+    def final(self, iteration: int, volumes: np.ndarray, displacement_um: np.ndarray | None = None) -> Scores:
         """Scores of the returned volumes: those of a scored iterate when it is the same stack (a method that
         returns its best iterate), else new ones (then also appended to the history at ``iteration``).
-        :attr:`returned_iteration` says which iterate of the history was returned."""
+        :attr:`returned_iteration` says which iterate of the history was returned. With the method's
+        displacement field the returned stack is scored again with it; the history keeps the volumes' own
+        scores (iterates carry no field), so the oracle columns compare like with like."""
         found = self._scored.get(_digest(volumes))
         if found is not None:
-            self.returned_iteration = found[0]
-            return found[1]
-        wall_s, cpu_s = self.elapsed()
-        self.returned_iteration = int(iteration)
-        return self._record(int(iteration), wall_s, cpu_s, volumes)
+            self.returned_iteration, scores = found
+        else:
+            wall_s, cpu_s = self.elapsed()
+            self.returned_iteration = int(iteration)
+            scores = self._record(int(iteration), wall_s, cpu_s, volumes)
+        return scores if displacement_um is None else self.evaluator.score(volumes, displacement_um)
 
     def history(self, diagnostics: pd.DataFrame | None) -> pd.DataFrame:
         """The scored iterates joined with the method's own diagnostics (loss, residual) by iteration and instant."""

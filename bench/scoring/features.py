@@ -5,7 +5,7 @@ families, beamlet ends inside the volume), a small cube of the volume at one
 instant around each feature is matched (scikit-image ``match_template``,
 normalised cross-correlation in 3-D) against a larger cube of the next
 instant; the correlation peak is refined per axis by the 3-point Gaussian fit
-of :mod:`bench.scoring.velocity`. This gives all three displacement components,
+of :mod:`bench.core.correlation`. This gives all three displacement components,
 including the depth component w that slice-wise correlation cannot see.
 
 Sizes are physical: the template's half side and the search radius are
@@ -24,7 +24,7 @@ from skimage.feature import match_template
 
 from bench.core.errors import ParameterError
 from bench.core.problem import EvalGrid
-from bench.scoring.velocity import subvoxel_offset
+from bench.core.correlation import subvoxel_offset
 
 # A search window with less than this fraction of the template's variance energy is not correlated.
 EMPTY_WINDOW = 1e-2

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.stats import median_abs_deviation
 from skimage.metrics import structural_similarity
 
 SSIM_SIGMA = 1.5
@@ -59,3 +60,36 @@ def nrmse(v: np.ndarray, t: np.ndarray, mask: np.ndarray | None = None) -> float
     """RMSE (over ``mask`` when given) divided by the whole truth's range max − min; NaN for a constant truth."""
     span = float(t.max() - t.min())
     return math.sqrt(mse(v, t, mask)) / span if span > 0 else math.nan
+
+
+GHOST_LEVEL_SIGMA = 3.0  # intensity this many background σ above the background level stands out of the noise
+
+
+def background(volume: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """(level, σ) of ``volume`` outside ``mask``: the median, and the robust spread 1.4826 · MAD.
+
+    Robust on purpose: a few streaks or ghosts outside the mask move neither;
+    the level is the floor a method leaves (a noise bias, a smear), σ its
+    grain. NaN for an empty background.
+    """
+    outside = volume[~mask].astype(np.float64)
+    if not outside.size:
+        return math.nan, math.nan
+    return float(np.median(outside)), float(median_abs_deviation(outside, scale="normal"))
+
+
+def ghost_fraction(volume: np.ndarray, mask: np.ndarray, level_sigma: tuple[float, float] | None = None) -> float:
+    """Of the intensity that stands out of the background, the share outside ``mask``.
+
+    With (level, σ) = :func:`background`, each voxel stands out by
+    max(v − level − 3σ, 0): what a method puts where there is no beamlet
+    beyond its own noise floor and grain (streaks, z-smear, ghost particles)
+    against what it puts in the beamlets. A uniform floor or zero-mean noise
+    adds almost nothing (3σ leaves 0.04 % of a normal noise's mean excess); the
+    truth's own Gaussian tails give about 0.4 %. NaN when nothing stands out. ``level_sigma``: the
+    :func:`background` of ``volume`` and ``mask`` where already known.
+    """
+    level, sigma = level_sigma if level_sigma is not None else background(volume, mask)
+    standing_out = np.maximum(volume.astype(np.float64) - level - GHOST_LEVEL_SIGMA * sigma, 0.0)
+    total = float(standing_out.sum())
+    return float(standing_out[~mask].sum()) / total if total > 0 else math.nan

@@ -25,6 +25,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import numpy as np
+from scipy.stats import median_abs_deviation
 
 from bench.core.errors import DatasetError
 
@@ -56,7 +57,7 @@ def background_fit(image: np.ndarray, *, dark_tags: bool) -> np.ndarray:
     for _ in range(FIT_ITERATIONS):
         coef, *_ = np.linalg.lstsq(design[keep], values[keep], rcond=None)
         residual = values - design @ coef
-        spread = 1.4826 * np.median(np.abs(residual[keep] - np.median(residual[keep])))
+        spread = median_abs_deviation(residual[keep], scale="normal")
         side = -residual if dark_tags else residual
         keep = side <= FIT_CLIP * spread
     return (_design(image.shape, 1) @ coef).reshape(image.shape)

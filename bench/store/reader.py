@@ -20,7 +20,8 @@ import pandas as pd
 from bench.core.columns import Column
 from bench.core.errors import BenchError
 from bench.core.problem import EvalGrid
-from bench.store.results import ERROR_FILE, MANIFEST, RESULTS_FILE, VOLUMES_FILE, ResultStore, has_jobs
+from bench.store.results import (DISPLACEMENT_FILE, ERROR_FILE, MANIFEST, RESULTS_FILE, VOLUMES_FILE, ResultStore,
+                                 has_jobs)
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,20 @@ class StoredJob:
         if v is None or name not in v:
             return None
         return v[name].astype(np.float32) * float(v[f"{name}_scale"])
+
+    @cached_property
+    def displacement(self) -> tuple[np.ndarray, EvalGrid] | None:
+        """A joint method's displacement field (pairs, nz, ny, nx, 3) µm as float32 and its grid (over the eval
+        grid's box); None when the method reported none or the file is damaged."""
+        path = self.folder / DISPLACEMENT_FILE
+        if not path.exists():
+            return None
+        try:
+            with np.load(path) as saved:
+                field, bounds = saved["displacement_um"].astype(np.float32), saved["bounds_um"]
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):  # damaged: missing_artifacts names it
+            return None
+        return field, EvalGrid(tuple(int(n) for n in field.shape[1:4]), tuple(tuple(b) for b in bounds))
 
     def table(self, name: str) -> pd.DataFrame | None:
         """Artifact table ``name`` (history, profiles, velocity, recovered_velocity), None when absent or

@@ -4,7 +4,8 @@ Layout::
 
     run.json                    schema version and the run's inputs
     parts/<job-key>.parquet     the rows of one finished (method, dataset) job
-    artifacts/<job-key>/        volumes.npz (≤ 64³ float16 recon and truth), columns.json
+    artifacts/<job-key>/        volumes.npz (≤ 64³ float16 recon and truth), displacement.npz (a joint
+                                method's displacement field, ≤ 64³ float16 µm), columns.json
                                 (declared columns), history.parquet (scored iterates),
                                 profiles.parquet, velocity.parquet, error.txt
     results.parquet             every part concatenated: one row per
@@ -50,6 +51,7 @@ MANIFEST = "run.json"
 RESULTS_FILE = "results.parquet"
 COLUMNS_FILE = "columns.json"
 VOLUMES_FILE = "volumes.npz"
+DISPLACEMENT_FILE = "displacement.npz"
 ERROR_FILE = "error.txt"
 JOBS_FOLDER = "jobs"  # the job cache under a results root
 ARTIFACT_SIZE = 64  # voxels: artifact volumes are at most 64³
@@ -74,6 +76,13 @@ def _half_precision(volumes: np.ndarray) -> tuple[np.ndarray, float]:
     scale = float(np.max(np.abs(volumes))) if volumes.size else 0.0
     scale = scale if scale > 0 else 1.0
     return (volumes / scale).astype(np.float16), scale
+
+
+def _small_displacement(field: np.ndarray) -> np.ndarray:
+    """A displacement field (pairs, nz, ny, nx, 3) µm on at most 64³ voxels (each component :func:`downsample`d;
+    the box is kept), float16: 3 significant digits, below 0.05 µm at the flows' ≤ 100 µm displacements."""
+    small = np.stack([np.stack([downsample(pair[..., c]) for c in range(3)], axis=-1) for pair in field])
+    return small.astype(np.float16)
 
 
 def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
@@ -180,6 +189,7 @@ class ResultStore:
         tables: Mapping[str, pd.DataFrame | None] | None = None,
         columns: Sequence[Mapping[str, Any]] = (),
         error: str | None = None,
+        displacement_um: np.ndarray | None = None,
     ) -> Path:
         """Write a job's small artifacts; call before :meth:`write_job`.
 
@@ -189,7 +199,10 @@ class ResultStore:
         grid's box, so the small grid is ``EvalGrid(shape, bounds_um)``) and
         ``times_s``. Each of ``tables`` (``history``, ``profiles``,
         ``velocity``) is written as ``<name>.parquet``; ``columns`` (the declared
-        result columns, :mod:`bench.core.columns`) as ``columns.json``.
+        result columns, :mod:`bench.core.columns`) as ``columns.json``. A
+        joint method's ``displacement_um`` (pairs, nz, ny, nx, 3) µm goes to
+        ``displacement.npz``: ``displacement_um`` float16 on its own grid (at
+        most 64³, :func:`_small_displacement`), ``bounds_um`` and ``times_s``.
         """
         self._create()
         folder = self.artifact_dir(job_key)
@@ -203,6 +216,10 @@ class ResultStore:
                 small, scale = _half_precision(np.stack([downsample(v) for v in stack]))
                 arrays[name], arrays[f"{name}_scale"] = small, np.float64(scale)
         atomic_write(folder / VOLUMES_FILE, lambda p: _save_npz(p, arrays))
+        if displacement_um is not None:
+            motion = {"displacement_um": _small_displacement(displacement_um), "bounds_um": arrays["bounds_um"],
+                      "times_s": arrays["times_s"]}
+            atomic_write(folder / DISPLACEMENT_FILE, lambda p: _save_npz(p, motion))
         for name, table in (tables or {}).items():
             if table is not None and len(table):
                 atomic_write(folder / f"{name}.parquet", lambda p, t=table: t.to_parquet(p, index=False))
