@@ -76,6 +76,30 @@ def test_one_at_a_time_varies_a_single_key():
     assert all(p.overrides["hash.levels"] == 16 for p in points if "hash.levels" not in p.labels)
 
 
+def test_a_profile_replaces_the_values_of_its_keys():
+    study = load_study(ROOT / "studies" / "verdict.toml")
+    quick, paper = study.for_profile("quick"), study.for_profile("paper")
+    assert quick.grid["time_budget_s"] == [10.0, 30.0] and paper.grid["time_budget_s"] == [60.0, 300.0, 1200.0]
+    assert quick.fixed["hash.rays"] == 768 and paper.fixed["hash.rays"] == 1024
+    assert quick.grid["poiseuille.photons_peak"] == paper.grid["poiseuille.photons_peak"]
+
+
+def test_a_shared_budget_reaches_every_method_that_declares_it(tmp_path):
+    from bench.core import registry
+
+    path = _study(tmp_path, """
+        methods = ["sart", "hash", "zsmear"]
+        datasets = ["poiseuille"]
+        [grid]
+        time_budget_s = [60, 300]
+        """)
+    planned = sweep.plan_sweep(load_study(path), profile="quick", device="cpu", registry=registry.default_registry())
+    budgets = {(p.job.method.name, p.labels["time_budget_s"]): p.job.method.params for p in planned}
+    assert budgets[("sart", 300)].time_budget_s == 300 and budgets[("hash", 60)].time_budget_s == 60
+    zsmear = [p.job.key for p in planned if p.job.method.name == "zsmear"]
+    assert len(zsmear) == 2 and len(set(zsmear)) == 1  # a baseline has no budget: one job for both points
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -85,6 +109,10 @@ def test_one_at_a_time_varies_a_single_key():
         ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\nviews=['9,10,42']", "do not exist"),
         ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\niterations=[1]", "<plugin>.<param>"),
         ("methods=['sart'\n", "not valid TOML"),
+        ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\n'sart.iterations'=[1]\n[profiles.quick.grid]\n"
+         "'sart.relaxation'=[1.0]", "adds no keys"),
+        ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\n'sart.iterations'=[1]\n[profiles.quick]\nrepeat=0",
+         "repeat = 0"),
     ],
 )
 def test_bad_study_files(tmp_path, text, message, capsys):

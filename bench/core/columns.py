@@ -127,4 +127,6 @@ ENGINE_COLUMNS = (
     Column("peak_gpu_mem_mb", "peak GPU memory", "MB", "lower", "job", nan_ok=True, digits=".0f"),
     Column("scoring_s", "engine scoring time (not charged)", "s", "none", "job", digits=".3g"),
     Column("iterations", "iterations", "", "none", "job", digits=".0f"),
+    Column("iterate_block", "voxels per block side on which the iterates were scored (bench.scoring.iterate_grid)",
+           "", "none", "job", digits=".0f"),
 )

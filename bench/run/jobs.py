@@ -121,8 +121,8 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
     the engine's scoring of iterates.
     """
     threads_policy.apply()
-    evaluator = Evaluator(metrics, problem, truth)
-    monitor = Monitor(evaluator)
+    monitor = Monitor.for_job(metrics, problem, truth)
+    evaluator = monitor.evaluator
     recon: Reconstruction | None = None
     error = trace = ""
     values: list[dict[str, float]] = [{} for _ in range(problem.n_instants)]
@@ -154,6 +154,7 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
         "wall_s": wall_s,
         "cpu_s": cpu_s,
         "scoring_s": monitor.scoring_wall_s,
+        "iterate_block": float(max(monitor.blocks)),
         "peak_mem_mb": meter.peak_mem_mb,
         "peak_gpu_mem_mb": meter.peak_gpu_mem_mb,
         "iterations": int(recon.iterations) if ok else 0,
@@ -166,7 +167,7 @@ def run_job(job: "Job", problem: Problem, truth: Truth, metrics: list[Any], *, p
         "metric_warnings": "\n".join(evaluator.warnings),
         **({c.name: float("nan") for c in TIME_TO_QUALITY} if not ok else time_to_quality(tables["history"])),
         **({c.name: float("nan") for c in ORACLE} if not ok
-           else oracle(tables["history"], monitor.returned_iteration)),
+           else oracle(monitor.oracle_rows(tables["history"]), monitor.returned_iteration)),
         "git_commit": git_commit(),
         "machine": machine(device),
         "timestamp": now_iso(),

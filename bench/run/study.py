@@ -14,9 +14,19 @@ A study file (see ``studies/``) holds::
     [fixed]                         # overrides shared by every point
     "hash.iterations" = 4000
 
-    [grid]                          # the swept keys: "views", or "<plugin>.<param>"
+    [grid]                          # the swept keys: "views", "time_budget_s" or "<plugin>.<param>"
     "hash.levels" = [4, 8, 12, 16, 20]
     "hash.features" = [1, 2, 4, 8]
+
+A ``[profiles.<profile>]`` table replaces, at that ``--profile``, ``repeat``
+and, in its ``fixed`` and ``grid`` tables, values of keys of ``[fixed]`` and
+``[grid]`` (e.g. shorter budgets at quick size): :meth:`Study.for_profile`.
+
+``time_budget_s`` is the wall-clock budget shared by every method of the
+study: it becomes ``<method>.time_budget_s`` of each method that declares
+that parameter (the iterative ones); the others (the baselines) run as
+they are, once for all budgets (their jobs are identical, so the job
+cache computes them once).
 
 Every key names a plug-in of the study (one of its methods or datasets, a
 metric, or ``problem``) and one of its parameters; ``rows`` and ``columns``
@@ -41,9 +51,12 @@ from bench.core.errors import BenchError
 from bench.core.geometry import FIMicGeometry, parse_views
 
 TOP_LEVEL_KEYS = {"title", "methods", "datasets", "mode", "metric", "instant", "rows", "columns",
-                  "fixed", "grid", "description", "repeat"}
+                  "fixed", "grid", "description", "repeat", "profiles"}
 MODES = ("grid", "one_at_a_time")
 PROBLEM = "problem"
+BUDGET = "time_budget_s"
+"""The shared key of a wall-clock budget, s: ``<method>.time_budget_s`` of every method that declares it."""
+BARE_KEYS = ("views", BUDGET)
 
 
 class StudyError(BenchError):
@@ -88,6 +101,15 @@ class Study:
     path: Path
     repeat: int = 1
     """Repetitions of every point (:mod:`bench.run.repetition`)."""
+    profiles: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per profile: ``repeat``, and ``fixed`` and ``grid`` tables of values that replace those of the same keys."""
+
+    def for_profile(self, profile: str) -> "Study":
+        """The study as it runs at ``profile``: its ``[profiles.<profile>]`` values in place."""
+        changes = self.profiles.get(profile, {})
+        return dataclasses.replace(self, fixed={**self.fixed, **changes.get("fixed", {})},
+                                   grid={**self.grid, **changes.get("grid", {})},
+                                   repeat=changes.get("repeat", self.repeat))
 
     def error(self, text: str) -> StudyError:
         return StudyError(f"study file {self.path}: {text}")
@@ -102,16 +124,20 @@ class Study:
             points.extend({key: value} for value in self.grid[key])
         return points
 
-    def points(self, geometry: FIMicGeometry | None = None, metrics: Iterable[str] = ()) -> list[StudyPoint]:
+    def points(self, geometry: FIMicGeometry | None = None, metrics: Iterable[str] = (),
+               budgeted: Iterable[str] = ()) -> list[StudyPoint]:
         """Every (method, dataset, combination) job, with views parsed and checked against ``geometry``
         (default: thesis Table 2.1). Keys of ``metrics`` reach every point; those of another method do not,
-        so one grid can compare methods."""
+        so one grid can compare methods. ``time_budget_s`` reaches the ``budgeted`` methods (those that declare
+        the parameter)."""
+        budgeted = set(budgeted)
         out = []
         used = set((geometry or FIMicGeometry.default()).view_numbers)
         shared = {PROBLEM, *metrics}
         for combo in self.combinations():
             values = {**self.fixed, **combo}
             views_text = values.pop("views", None)
+            budget = values.pop(BUDGET, None)
             try:
                 views = parse_views(views_text) if views_text is not None else None
             except BenchError as exc:
@@ -124,6 +150,8 @@ class Study:
             for method in self.methods:
                 for dataset in self.datasets:
                     mine = {k: v for k, v in values.items() if k.split(".", 1)[0] in {method, dataset, *shared}}
+                    if budget is not None and method in budgeted:
+                        mine.setdefault(f"{method}.{BUDGET}", budget)
                     out.append(StudyPoint(method, dataset, mine, views, labels=dict(combo)))
         return out
 
@@ -132,7 +160,7 @@ class Study:
         mine = {"methods": set(self.methods), "datasets": set(self.datasets), "metrics": set(known["metrics"])}
         for key in [*self.fixed, *self.grid]:
             plugin = key.split(".", 1)[0]
-            if key == "views" or plugin == PROBLEM or any(plugin in names for names in mine.values()):
+            if key in BARE_KEYS or plugin == PROBLEM or any(plugin in names for names in mine.values()):
                 continue
             kind = next((k for k, names in known.items() if plugin in names), None)
             if kind is None:
@@ -188,8 +216,9 @@ def load_study(path: str | Path) -> Study:
     methods, datasets = _names(data, "methods", path), _names(data, "datasets", path)
     fixed = data.get("fixed", {})
     for key in [*grid, *fixed]:
-        if key != "views" and "." not in key:
-            raise StudyError(f"study file {path}: key {key!r} must be 'views' or '<plugin>.<param>'")
+        if key not in BARE_KEYS and "." not in key:
+            raise StudyError(f"study file {path}: key {key!r} must be one of {', '.join(BARE_KEYS)} or "
+                             "'<plugin>.<param>'")
     instant = data.get("instant", 0)
     if isinstance(instant, bool) or not isinstance(instant, int) or instant < 0:
         raise StudyError(f"study file {path}: instant = {instant!r} must be an instant number 0, 1, ...")
@@ -201,6 +230,25 @@ def load_study(path: str | Path) -> Study:
     repeat = data.get("repeat", 1)
     if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
         raise StudyError(f"study file {path}: repeat = {repeat!r} must be a whole number ≥ 1 of repetitions")
+    profiles = data.get("profiles", {})
+    if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
+        raise StudyError(f"study file {path}: [profiles] holds one table per profile, e.g. [profiles.quick]")
+    for profile, changes in profiles.items():
+        where = f"study file {path}: [profiles.{profile}]"
+        unknown = sorted(set(changes) - {"repeat", "fixed", "grid"})
+        if unknown:
+            raise StudyError(f"{where} has {unknown}; it may hold repeat, [profiles.{profile}.fixed] and "
+                             f"[profiles.{profile}.grid]")
+        value = changes.get("repeat", 1)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise StudyError(f"{where} repeat = {value!r} must be a whole number ≥ 1")
+        for table, known in (("fixed", fixed), ("grid", grid)):
+            for key, value in changes.get(table, {}).items():
+                if key not in known:
+                    raise StudyError(f"{where} {table}: {key!r} is not a key of [{table}]; a profile replaces "
+                                     "values, it adds no keys")
+                if table == "grid" and (not isinstance(value, list) or not value):
+                    raise StudyError(f"{where} grid: {key!r} must be a non-empty list")
     if columns is not None and columns == rows:
         raise StudyError(f"study file {path}: rows and columns are both {rows!r}; give columns another key")
     return Study(
@@ -217,4 +265,5 @@ def load_study(path: str | Path) -> Study:
         grid={k: list(v) for k, v in grid.items()},
         path=path,
         repeat=repeat,
+        profiles={k: dict(v) for k, v in profiles.items()},
     )

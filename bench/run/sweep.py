@@ -14,6 +14,7 @@ task declares the CPUs (and, for CUDA jobs, the GPU) it needs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +33,7 @@ from bench.run.jobs import Pending, check_workers, execute_jobs, metric_instance
 from bench.run.runner import write_summary
 from bench.report.jobs import job_label
 from bench.store.results import ResultStore, job_cache
-from bench.run.study import Study, dataset_instants, load_study
+from bench.run.study import BUDGET, Study, dataset_instants, load_study
 
 
 def _assignments(overrides: dict[str, Any]) -> tuple[str, ...]:
@@ -57,7 +58,9 @@ def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_regi
     study.check_plugins({kind: registry.names(kind) for kind in plugin_registry.KINDS})
     geometry = FIMicGeometry.from_csv(calibration) if calibration is not None else None
     planned = []
-    for point in study.points(geometry, registry.names("metrics")):
+    budgeted = [m for m in study.methods
+                if BUDGET in {f.name for f in dataclasses.fields(registry.get("methods", m).Params)}]
+    for point in study.points(geometry, registry.names("metrics"), budgeted):
         assignments = _assignments(point.overrides)
         try:
             plan = make_plan(registry, methods=point.method, datasets=point.dataset, profile=profile,
@@ -109,7 +112,7 @@ def _swept_order(value: Any) -> tuple[int, float, str]:
 def cli_sweep(args: argparse.Namespace) -> tuple[int, Path]:
     """``python -m bench sweep STUDY``: (0 when every point succeeded, 1 when any failed; the run folder)."""
     check_workers(args.workers)
-    study = load_study(args.study)
+    study = load_study(args.study).for_profile(args.profile)
     registry = plugin_registry.default_registry()
     planned = plan_sweep(study, profile=args.profile, device=args.device, registry=registry,
                          calibration=args.calibration, imaging=args.imaging, data_root=Path(args.data))

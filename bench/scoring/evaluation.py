@@ -27,11 +27,13 @@ import pandas as pd
 
 from bench.core.columns import ENGINE_COLUMNS, Column, as_columns
 from bench.core.errors import ParameterError
-from bench.scoring.normalise import normalise_pair
 from bench.core.plugins import Volumes
 from bench.core.problem import Problem
-from bench.scoring.quality import SSIM_SIGMA, background, ssim_map
 from bench.core.truth import Truth
+from bench.scoring.iterate_grid import MAX_ITERATE_SIDE, block_mean, coarse_problem_truth, iterate_blocks
+from bench.scoring.normalise import normalise_pair
+from bench.scoring.oracle import TARGETS
+from bench.scoring.quality import SSIM_SIGMA, background, ssim_map
 
 
 class IterateError(ValueError):
@@ -249,14 +251,36 @@ class Monitor:
     instant with ``wall_s`` and ``cpu_s`` of the method so far.
     """
 
-    def __init__(self, evaluator: Evaluator) -> None:
+    def __init__(self, evaluator: Evaluator, coarse: Evaluator | None = None,
+                 blocks: tuple[int, int, int] = (1, 1, 1)) -> None:
         self.evaluator = evaluator
+        self.coarse = coarse
+        """Scores the iterates on block means of ``blocks`` voxels (:mod:`bench.scoring.iterate_grid`); None: on
+        the eval grid, like the result."""
+        self.blocks = blocks
         self.rows: list[dict[str, float]] = []
         self.scoring_wall_s = 0.0
         self.scoring_cpu_s = 0.0
         self._start = (time.perf_counter(), time.process_time())
         self._scored: dict[str, tuple[int, Scores]] = {}  # digest of every scored stack: its iteration, scores
         self.returned_iteration: int | None = None
+        # With coarse scoring: per oracle target column, (worst-instant value, iteration, full-grid stack) of the best
+        # iterate so far, and the full-grid rows of the returned volumes and those iterates (oracle_rows()).
+        self._best: dict[str, tuple[float, int, np.ndarray]] = {}
+        self._full_rows: list[dict[str, float]] = []
+
+    @classmethod
+    def for_job(cls, metrics: Sequence[Any], problem: Problem, truth: Truth,
+                max_side: int = MAX_ITERATE_SIDE) -> "Monitor":
+        """The monitor of a job: iterates on the coarse grid where an axis of the eval grid is longer than
+        ``max_side`` voxels (:func:`bench.scoring.iterate_grid.iterate_blocks`), the result on the eval grid."""
+        evaluator = Evaluator(metrics, problem, truth)
+        blocks = iterate_blocks(problem.eval_grid.shape, max_side)
+        if blocks == (1, 1, 1):
+            return cls(evaluator)
+        coarse = Evaluator(evaluator.metrics, *coarse_problem_truth(problem, truth, blocks))
+        coarse.warnings = evaluator.warnings  # one list of skipped metrics for the job
+        return cls(evaluator, coarse, blocks)
 
     def elapsed(self) -> tuple[float, float]:
         """Wall and CPU seconds of the method since the start, scoring excluded."""
@@ -275,19 +299,35 @@ class Monitor:
             self.scoring_cpu_s += time.process_time() - tic[1]
 
     def _record(self, iteration: int, wall_s: float, cpu_s: float, stack: np.ndarray) -> Scores:
-        scores = self.evaluator.score(stack)
+        if self.coarse is None:
+            scores = self.evaluator.score(stack)
+        else:
+            scores = self.coarse.score(block_mean(stack, self.blocks))
+            self._keep_best(iteration, stack, scores)
         for instant, values in enumerate(scores.per_instant):
             self.rows.append({"iteration": iteration, "instant": instant, "wall_s": wall_s, "cpu_s": cpu_s,
                               **values})
         self._scored[_digest(stack)] = (iteration, scores)
         return scores
 
+    def _keep_best(self, iteration: int, stack: np.ndarray, scores: Scores) -> None:
+        """Keep the full-grid stack of the best coarse-scored iterate of every oracle target column."""
+        for column, *_ in TARGETS:
+            values = [row.get(column, math.nan) for row in scores.per_instant]
+            if not values or any(math.isnan(v) for v in values):
+                continue
+            worst = max(values)
+            if column not in self._best or worst < self._best[column][0]:
+                shared = next((s for _, i, s in self._best.values() if i == iteration), None)
+                self._best[column] = (worst, iteration, shared if shared is not None else stack.copy())
+
     def final(self, iteration: int, volumes: np.ndarray, displacement_um: np.ndarray | None = None) -> Scores:
         """Scores of the returned volumes: those of a scored iterate when it is the same stack (a method that
         returns its best iterate), else new ones (then also appended to the history at ``iteration``).
         :attr:`returned_iteration` says which iterate of the history was returned. With the method's
         displacement field the returned stack is scored again with it; the history keeps the volumes' own
-        scores (iterates carry no field), so the oracle columns compare like with like."""
+        scores (iterates carry no field), so the oracle columns compare like with like. With coarse iterate
+        scoring the returned volumes and the oracle's iterates are scored again on the eval grid."""
         found = self._scored.get(_digest(volumes))
         if found is not None:
             self.returned_iteration, scores = found
@@ -295,7 +335,25 @@ class Monitor:
             wall_s, cpu_s = self.elapsed()
             self.returned_iteration = int(iteration)
             scores = self._record(int(iteration), wall_s, cpu_s, volumes)
+        if self.coarse is not None:
+            scores = self.evaluator.score(volumes)
+            self._full_rows = self._rows_of(self.returned_iteration, scores)
+            done = {self.returned_iteration}
+            for _, best_iteration, stack in self._best.values():
+                if best_iteration not in done:
+                    done.add(best_iteration)
+                    self._full_rows += self._rows_of(best_iteration, self.evaluator.score(stack))
+            self._best.clear()
         return scores if displacement_um is None else self.evaluator.score(volumes, displacement_um)
+
+    @staticmethod
+    def _rows_of(iteration: int, scores: Scores) -> list[dict[str, float]]:
+        return [{"iteration": iteration, "instant": i, **values} for i, values in enumerate(scores.per_instant)]
+
+    def oracle_rows(self, history: pd.DataFrame) -> pd.DataFrame:
+        """The scored iterates the oracle chooses among: the whole ``history`` when iterates are scored on the
+        eval grid, else the full-grid scores of the returned volumes and of each target's best coarse iterate."""
+        return history if self.coarse is None else pd.DataFrame(self._full_rows)
 
     def history(self, diagnostics: pd.DataFrame | None) -> pd.DataFrame:
         """The scored iterates joined with the method's own diagnostics (loss, residual) by iteration and instant."""
