@@ -4,9 +4,10 @@
 #   benchmarks/newcomer.sh [REPOSITORY] [WORK_FOLDER]
 #
 # REPOSITORY defaults to this checkout (its committed HEAD: uncommitted changes are not cloned); WORK_FOLDER
-# to a new temporary folder, removed at the end unless KEEP=1. Prints each command's wall time with the
-# 1-minute load average before and after it, the core count and the leaderboard's widest line. Every time the
-# README quotes comes from this script.
+# to a new temporary folder, removed at the end unless KEEP=1. Caches start empty, as on a newcomer's machine
+# (pip's, uv's and matplotlib's, under WORK_FOLDER/cache); WARM=1 keeps the user's. Prints each command's wall
+# time with the 1-minute load average before and after it, the core count and the leaderboard's widest line.
+# Every time the README quotes comes from this script.
 set -euo pipefail
 repo=${1:-$(cd "$(dirname "$0")/.." && pwd)}
 work=${2:-$(mktemp -d)}
@@ -15,6 +16,10 @@ if [ -e "$work/clone" ]; then  # the clone must be fresh: an old one would be ti
   echo "newcomer.sh: $work/clone exists; give a new or empty WORK_FOLDER" >&2; exit 2
 fi
 [ "${KEEP:-0}" = 1 ] || trap 'rm -rf "$work"' EXIT
+if [ "${WARM:-0}" != 1 ]; then
+  export XDG_CACHE_HOME=$work/cache PIP_NO_CACHE_DIR=1
+  mkdir -p "$XDG_CACHE_HOME"
+fi
 load() { cut -d' ' -f1 /proc/loadavg; }
 timed() {  # timed LABEL COMMAND...: run it in WORK (the clone once it exists), its output to LABEL.log
   local label=$1; shift
@@ -27,7 +32,7 @@ timed() {  # timed LABEL COMMAND...: run it in WORK (the clone once it exists), 
     "$(( (ms % 60000) / 1000 )).$(( (ms % 1000) / 100 ))" "$before" "$(load)" "$status"
   return $status
 }
-echo "newcomer run: $(date -u +%FT%TZ), $(nproc) cores, $(uname -srm), clone of $repo"
+echo "newcomer run: $(date -u +%FT%TZ), $(nproc) cores, $(uname -srm), clone of $repo, caches $([ "${WARM:-0}" = 1 ] && echo warm || echo empty)"
 timed clone git clone -q "$repo" clone || { cat "$work/clone.log"; exit 1; }
 timed make-demo make demo || { tail -20 "$work/make-demo.log"; exit 1; }
 timed make-test make test || { tail -20 "$work/make-test.log"; exit 1; }

@@ -244,3 +244,24 @@ def test_real_repetitions_build_their_own_entries_and_redraw_the_noise(tmp_path,
     row = summary.loc[("zsmear", "mask_nrmse")]
     assert row["n"] == 3 and row["low"] < row["median"] < row["high"]
     assert f"{row['median']:.4g} [" in out
+
+
+def _job(method: str, budget: float, value: float, baseline: bool = False):
+    import types
+
+    return types.SimpleNamespace(method=method, ok=True, baseline=baseline, labels={"time_budget_s": budget},
+                                 value=lambda name, instant, v=value: v)
+
+
+def test_the_study_verdict_names_the_best_real_method_per_swept_value_with_its_interval():
+    from bench.report.study_section import StudySection
+
+    column = Column("velocity_rms_pct", "velocity RMS error", "% u_max", "lower", "pair", digits=".3g")
+    jobs = [_job("sart", 10.0, v) for v in (2.0, 2.1, 2.2)] + [_job("hash", 10.0, v) for v in (8.0, 8.5, 9.0)]
+    jobs += [_job("sart", 30.0, v) for v in (2.0, 2.1, 2.9)] + [_job("hash", 30.0, v) for v in (1.9, 2.5, 3.0)]
+    jobs += [_job("zsmear", b, 0.1, baseline=True) for b in (10.0, 30.0)]  # a baseline is never the verdict
+    text = StudySection._verdict(jobs, {"rows": "time_budget_s"}, column, 1)
+    first, second = text.split("<li>")[1:]
+    assert first.startswith("time_budget_s = 10.0: sart beats hash (P = 1.00), with velocity RMS error 2.1 [2, 2.2]")
+    assert second.startswith("time_budget_s = 30.0: sart and hash tie")
+    assert "zsmear" not in text

@@ -81,7 +81,7 @@ def test_a_profile_replaces_the_values_of_its_keys():
     quick, paper = study.for_profile("quick"), study.for_profile("paper")
     assert quick.grid["time_budget_s"] == [10.0, 30.0] and paper.grid["time_budget_s"] == [60.0, 300.0, 1200.0]
     assert quick.fixed["hash.rays"] == 768 and paper.fixed["hash.rays"] == 1024
-    assert quick.grid["poiseuille.photons_peak"] == paper.grid["poiseuille.photons_peak"]
+    assert quick.grid["poiseuille.photons_peak"] == [100.0] and paper.grid["poiseuille.preset"] == ["low_light"]
 
 
 def test_a_shared_budget_reaches_every_method_that_declares_it(tmp_path):

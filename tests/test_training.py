@@ -173,6 +173,18 @@ def test_fourier_training_reduces_loss(problem, methods):
     assert history.dropna(subset=["proj_ssim"])["proj_ssim"].min() > 0.8
 
 
+def test_the_total_variation_term_smooths_the_field(problem, methods):
+    cls = methods["hash"]
+
+    def roughness(tv_weight: float) -> float:
+        params = cls.make_params("paper", {**TINY, "iterations": 120, "eval_every": 120, "lr_decay": 1.0,
+                                           "holdout_patience": 0, "tv_weight": tv_weight})
+        volume = cls(params).reconstruct(problem, progress=lambda i, n: None).volumes[0]
+        return float(sum(np.abs(np.diff(volume, axis=a)).mean() for a in range(3)) / np.abs(volume).mean())
+
+    assert roughness(100.0) < 0.85 * roughness(0.0)  # 1.64 against 2.08 when written
+
+
 def test_time_budget_stops_training(problem, methods):
     cls = methods["hash"]
     params = cls.make_params("paper", {**TINY, "iterations": 100_000, "time_budget_s": 1.0, "eval_every": 1000})

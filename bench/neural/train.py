@@ -55,6 +55,7 @@ from bench.neural.field import NeuralField
 from bench.neural.rays import RayTable
 from bench.neural.render import render
 from bench.neural.sampling import DepthProposal, PixelProposal, RaySampler, occupancy_from_images
+from bench.neural.regularisation import TotalVariation
 from bench.core.problem import EvalGrid, Problem, Reconstruction
 from bench.neural.checkpoint import Checkpoint, TrainingState
 
@@ -100,6 +101,7 @@ class TrainingParams:
     uniform_fraction: float = 0.25  # share of the ray draws spread uniformly over the pixels (intensity sampling)
     depth_sampling: str = "uniform"  # "uniform" strata, or "occupancy": depths where a back-projection sees light
     holdout_patience: int = 3  # evaluations without a lower held-out NRMSE before training stops (0: never)
+    tv_weight: float = 0.0  # weight of the total variation on random cubes in the loss (bench.neural.regularisation)
 
     def __post_init__(self) -> None:
         positive = {"rays": self.rays, "samples": self.samples, "iterations": self.iterations,
@@ -120,6 +122,8 @@ class TrainingParams:
         if not 0 < self.uniform_fraction <= 1:
             raise ParameterError(f"uniform_fraction must lie in (0, 1] (a floor keeps the loss unbiased), "
                                  f"not {self.uniform_fraction}")
+        if not (math.isfinite(self.tv_weight) and self.tv_weight >= 0):
+            raise ParameterError(f"tv_weight must be a number ≥ 0 (0: no total variation term), not {self.tv_weight}")
         if self.holdout_patience < 0:
             raise ParameterError(f"holdout_patience must be ≥ 0 evaluations (0: train every iteration), "
                                  f"not {self.holdout_patience}")
@@ -290,11 +294,13 @@ def make_optimizer(field: nn.Module, learning_rate: float) -> torch.optim.Adam:
 def training_step(
     field: nn.Module, optimizer: torch.optim.Optimizer, data: TrainingData, rays: int, samples: int,
     generator: torch.Generator, sampler: RaySampler | None = None, proposal: PixelProposal | None = None,
+    regulariser: TotalVariation | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Draw ``rays`` (instant, pixel) pairs (uniformly, or from ``sampler``), render them and take one step.
 
     Returns the loss (mean squared error, importance-weighted with a sampler;
-    detached), the squared errors (R,) and the instants (R,). The step is
+    detached; the ``regulariser``'s term is added to what is minimised, not
+    to this), the squared errors (R,) and the instants (R,). The step is
     skipped when the loss is not finite.
     """
     device = data.targets.device
@@ -307,9 +313,10 @@ def training_step(
     predicted = render_pixels(field, data, pixels, instants, samples, generator, proposal)
     squared = (predicted - data.targets[instants, pixels]) ** 2
     loss = squared.mean() if weights is None else (weights * squared).mean()
-    if bool(torch.isfinite(loss)):
+    total = loss if regulariser is None else loss + regulariser(field, generator)
+    if bool(torch.isfinite(total)):
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        total.backward()
         optimizer.step()
     return loss.detach(), squared.detach(), instants
 
@@ -373,6 +380,8 @@ def train_field(
     sampler = (RaySampler.by_intensity(data.targets, data.train_pixels, params.uniform_fraction)
                if params.ray_sampling == "intensity" else None)
     proposal = _proposal(problem, data, params, device)
+    regulariser = (TotalVariation(params.tv_weight, problem.eval_grid.bounds_um, problem.eval_grid.spacing_um,
+                                  data.times) if params.tv_weight > 0 else None)
     checkpoint = Checkpoint.of(params.checkpoint_dir, method, params, problem, implementation)
     resumed_from = checkpoint.restore(state, device)
     eval_s = 0.0
@@ -414,7 +423,7 @@ def train_field(
             start = time.perf_counter()
             lr = optimizer.param_groups[0]["lr"]
             loss, squared, instants = training_step(field, optimizer, data, params.rays, params.samples,
-                                                    state.generator, sampler, proposal)
+                                                    state.generator, sampler, proposal, regulariser)
             if not bool(torch.isfinite(loss)):
                 raise diverged(f"training loss became {loss.item()} at iteration {state.iteration + 1}")
             state.scheduler.step()

@@ -492,18 +492,27 @@ def _swept_axis(ax, x: np.ndarray, numeric: bool, labels: Sequence, positions: S
 
 
 def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, metric: str,
-                positions: Sequence[float] | None = None, x_label: str | None = None) -> bytes:
+                positions: Sequence[float] | None = None, x_label: str | None = None,
+                interval: tuple[pd.DataFrame, pd.DataFrame] | None = None) -> bytes:
     """``metric`` against the swept ``key``: one line per column of ``table`` (index: the key's values).
 
     ``positions`` (one number per index value, e.g. the number of views of a
     view subset) and ``x_label`` replace the index and the key on the x axis,
-    scaled by :func:`_swept_axis`.
+    scaled by :func:`_swept_axis`. ``interval`` (low, high tables shaped like
+    ``table``) adds error bars where both bounds are finite.
     """
     fig = Figure(figsize=(6.0, 3.6))
     ax = fig.subplots()
     x, numeric = _swept_x(table.index, positions)
     for name in table.columns:
-        ax.plot(x, table[name].to_numpy(dtype=float), "o-", color=colours.get(name), label=str(name))
+        y = table[name].to_numpy(dtype=float)
+        ax.plot(x, y, "o-", color=colours.get(name), label=str(name))
+        if interval is not None:
+            low, high = (bound[name].to_numpy(dtype=float) for bound in interval)
+            known = np.isfinite(low) & np.isfinite(high) & np.isfinite(y)
+            if known.any():
+                ax.errorbar(np.asarray(x)[known], y[known], yerr=[y[known] - low[known], high[known] - y[known]],
+                            fmt="none", ecolor=colours.get(name), capsize=3, lw=1)
     _swept_axis(ax, x, numeric, list(table.index), positions)
     ax.set_xlabel(x_label or key, fontsize=8)
     ax.set_ylabel(metric, fontsize=8)

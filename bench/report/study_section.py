@@ -14,6 +14,7 @@ from bench.report import figures, leaderboard
 from bench.report import html as kit
 from bench.report.content import FIGURE_NAMES, SCOPE_ORDER, best_index
 from bench.report.jobs import JobView, finite, value_order, view_count
+from bench.scoring.intervals import median_interval, probability_of_improvement, tied
 
 
 class StudySection:
@@ -38,6 +39,7 @@ class StudySection:
                 continue
             parts.append(f"<h3>{kit.escape(dataset)}</h3>")
             if column is not None:
+                parts.append(self._verdict(jobs, study, column, instant))
                 parts.append(self._study_tables(jobs, study, column, instant))
             times = [(j.label, float(v), j.colour) for j in jobs
                      if j.ok and finite(v := j.value(FIGURE_NAMES.wall_time))]
@@ -72,18 +74,58 @@ class StudySection:
             points = [j for j in ok if key in j.labels]
             if not points:
                 continue
-            table = self._pivot(points, key, None, at_instant)
+            table, low, high = self._interval_pivot(points, key, at_instant)
+            repeated = bool(np.isfinite(low.to_numpy(dtype=float)).any())
             parts.append(f"<h4>{kit.escape(column.label)} against {kit.escape(key)}</h4>")
-            parts.append(self._pivot_html(table, key, column))
+            if repeated:
+                parts.append("<p>The median of each point's repetitions, with its 95 % bootstrap interval in brackets "
+                             "and as error bars.</p>")
+            parts.append(self._pivot_html(table, key, column, (low, high) if repeated else None))
             counts = [view_count(v, self.all_views) for v in table.index] if key == "views" else []
             positions = counts if counts and None not in counts else None
             image = figures.study_lines(table, colours, key=key, metric=column.heading, positions=positions,
-                                        x_label="number of views" if positions is not None else None)
+                                        x_label="number of views" if positions is not None else None,
+                                        interval=(low, high) if repeated else None)
             parts.append(kit.image(image, f"{column.label} vs {key}"))
             parts.append(self._study_headlines(points, key, positions))
         if not parts:
             parts.append(kit.note("No successful study point: the study table is empty."))
         return "".join(parts)
+
+    @staticmethod
+    def _verdict(jobs: list[JobView], study: dict[str, Any], column: Column, instant: int) -> str:
+        """One sentence per value of every swept key (``rows`` first): the real method with the best median of
+        the study metric, its 95 % interval, and the probability that it beats the runner-up (a tie when the
+        rank is not significant, :func:`bench.scoring.intervals.tied`); "" without a ranked column."""
+        if column.better not in ("lower", "higher"):
+            return ""
+        values: dict[tuple[str, Any], dict[str, list[float]]] = {}
+        keys = list(dict.fromkeys([k for k in (study.get("rows"),) if k] + [k for j in jobs for k in j.labels]))
+        for key in keys:
+            for j in jobs:
+                if j.ok and not j.baseline and key in j.labels:
+                    values.setdefault((key, j.labels[key]), {}).setdefault(j.method, []).append(
+                        float(j.value(column.name, instant)))
+        sentences = []
+        for key, row in sorted(values, key=lambda cell: (keys.index(cell[0]), value_order(cell[0], None)(cell[1]))):
+            methods = values[key, row]
+            ranked = sorted(((median_interval(v), m) for m, v in methods.items() if median_interval(v).n),
+                            key=lambda item: item[0].median, reverse=column.better == "higher")
+            if len(ranked) < 2:
+                continue
+            (first, best), (second, runner) = ranked[:2]
+            p = probability_of_improvement(methods[best], methods[runner], column.better)
+            bounds = f" [{column.text(first.low)}, {column.text(first.high)}]" if first.known else ""
+            verdict = (f"{best} and {runner} tie (P = {p:.2f} that {best} is better)" if tied(first, second, p)
+                       else f"{best} beats {runner} (P = {p:.2f})")
+            sentences.append(f"<li>{kit.escape(key)} = {kit.escape(row)}: {kit.escape(verdict)}, with "
+                             f"{kit.escape(column.label)} {kit.escape(column.text(first.median))}{kit.escape(bounds)}"
+                             f"{kit.escape(' ' + column.unit if column.unit else '')} (median of {first.n}) against "
+                             f"{kit.escape(column.text(second.median))}.</li>")
+        if not sentences:
+            return ""
+        return (f"<p><strong>Verdict</strong> at instant t{instant}, real methods only (median and 95 % bootstrap "
+                f"interval over the repetitions):</p><ul>{''.join(sentences)}</ul>")
 
     @cached_property
     def job_headlines(self) -> pd.DataFrame:
@@ -125,8 +167,26 @@ class StudySection:
         table = frame.groupby(["row", "column"], sort=False)["value"].mean().unstack("column")
         return table.reindex(index=order_rows, columns=order_columns)
 
+    def _interval_pivot(self, points: list[JobView], key: str, value: Callable[[JobView], float]
+                        ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+        """Like :meth:`_pivot` (methods as columns), the median of the jobs that share a cell (a point's
+        repetitions) and the bounds of its 95 % bootstrap interval (NaN below three repetitions)."""
+        cells: dict[tuple[Any, str], list[float]] = {}
+        for j in points:
+            cells.setdefault((j.labels[key], j.method), []).append(float(value(j)))
+        intervals = {cell: median_interval(values) for cell, values in cells.items()}
+        template = self._pivot(points, key, None, value)
+        out = []
+        for part in ("median", "low", "high"):
+            table = template.copy()
+            for (row, method), interval in intervals.items():
+                table.loc[row, method] = getattr(interval, part)
+            out.append(table)
+        return out[0], out[1], out[2]
+
     @staticmethod
-    def _pivot_html(table: pd.DataFrame, rows_key: str, column: Column) -> str:
+    def _pivot_html(table: pd.DataFrame, rows_key: str, column: Column,
+                    interval: tuple[pd.DataFrame, pd.DataFrame] | None = None) -> str:
         values = table.to_numpy(dtype=float)
         best = best_index(list(values.ravel()), column)
         columns = list(table.columns)
@@ -135,6 +195,9 @@ class StudySection:
             cells = [kit.Cell(kit.escape(index), ("text",))]
             for j in range(len(columns)):
                 flat = i * len(columns) + j
-                cells.append(kit.Cell(kit.escape(column.text(values[i, j])), ("best",) if flat in best else ()))
+                text = column.text(values[i, j])
+                if interval is not None and np.isfinite(interval[0].iat[i, j]):
+                    text += f" [{column.text(interval[0].iat[i, j])}, {column.text(interval[1].iat[i, j])}]"
+                cells.append(kit.Cell(kit.escape(text), ("best",) if flat in best else ()))
             rows.append(("", cells))
         return kit.table([rows_key, *(str(c) for c in columns)], rows)
