@@ -30,9 +30,9 @@ $(STAMP)-test: $(STAMP)
 
 install: $(STAMP)
 
-# One method of each family on the quick Poiseuille dataset (64³ grid, binning 4) and its report: 7 min 37 s from a
-# fresh clone, install included (benchmarks/newcomer.sh times it; README, "Quick start"); `make demo-all` runs every
-# method (TV, SIRT, Fourier and the joint methods too; not timed).
+# One method of each family on the quick Poiseuille dataset (64³ grid, binning 4) and its report: 2 min 36 s from a
+# fresh clone on an idle machine, install included (benchmarks/newcomer.sh times it; README, "Quick start");
+# `make demo-all` runs every method (TV, SIRT, Fourier and the joint methods too; not timed).
 DEMO_METHODS := zsmear,backprojection,sart,mart,rld,cgls,osem,hash
 
 demo: install
