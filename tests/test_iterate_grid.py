@@ -65,3 +65,28 @@ def test_small_grids_score_every_iterate_on_the_eval_grid():
     assert monitor.coarse is None and monitor.blocks == (1, 1, 1)
     history = object()
     assert monitor.oracle_rows(history) is history
+
+
+def test_a_field_is_asked_for_its_iterates_on_the_coarse_grid_and_its_returned_iterate_found():
+    problem, truth = _case()
+    stacks = [problem.meta["volumes"] + np.float32(noise) for noise in (0.3, 0.0, 0.1)]
+    asked = []
+
+    def field(stack):
+        def volumes(grid=None):
+            asked.append(grid)
+            return stack if grid is None else block_mean(stack, (1, 2, 2))
+        return volumes
+
+    monitor = Monitor.for_job(_metrics(), problem, truth, max_side=32)
+    for k, stack in enumerate(stacks):
+        monitor(k, field(stack))
+    assert [g.shape for g in asked] == [(16, 32, 32)] * 3 and not monitor._best  # no full stack kept
+    full = Evaluator(_metrics(), problem, truth)
+    returned = monitor.final(3, stacks[1].copy())
+    assert monitor.returned_iteration == 1 and len(monitor.rows) == 9  # 3 instants; found among the iterates: no new row
+    assert returned.per_instant[0]["mask_nrmse"] == pytest.approx(full.score(stacks[1]).per_instant[0]["mask_nrmse"])
+    history = object()
+    assert monitor.oracle_rows(history) is history  # oracle and returned iterate: both coarse figures
+    monitor.final(3, stacks[1] + np.float32(1.0))  # volumes no iterate had: a new, coarse-scored row
+    assert monitor.returned_iteration == 3 and len(monitor.rows) == 12

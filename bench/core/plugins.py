@@ -22,7 +22,9 @@ from bench.core.problem import EvalGrid, Problem, Reconstruction
 from bench.core.truth import Truth
 
 Volumes = np.ndarray | Callable[[], np.ndarray]
-"""An iterate: volumes (instants, nz, ny, nx) on the eval grid, or a function returning them."""
+"""An iterate: volumes (instants, nz, ny, nx) on the eval grid, or a function returning them. A function
+that takes a ``grid`` keyword (an :class:`EvalGrid`) may be asked for the iterate on a coarser grid over the
+same box (a neural field, whose evaluation costs the number of points; :mod:`bench.scoring.iterate_grid`)."""
 
 MonitorCallback = Callable[[int, Volumes], None]
 """``monitor(iteration, volumes)``: how a method reports an iterate for the engine to score. It returns

@@ -386,9 +386,10 @@ def train_field(
     resumed_from = checkpoint.restore(state, device)
     eval_s = 0.0
 
-    def volumes_now() -> np.ndarray:
+    def volumes_now(grid: EvalGrid | None = None) -> np.ndarray:
+        """The field on ``grid`` (default the eval grid; the engine may ask for its coarser iterate grid)."""
         return np.stack([
-            evaluate_grid(field, problem.eval_grid, float(t), device) for t in data.times.tolist()
+            evaluate_grid(field, grid or problem.eval_grid, float(t), device) for t in data.times.tolist()
         ]).astype(np.float32) * np.float32(data.image_scale)
 
     best = _BestField()

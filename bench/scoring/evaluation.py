@@ -237,6 +237,18 @@ class Evaluator:
         return Scores(per_instant, tables)
 
 
+FINGERPRINT_BLOCKS = (4, 4, 4)  # a coarse iterate's fingerprint: block means of 4³ coarse voxels (32³ at 256³)
+FINGERPRINT_TOLERANCE = 0.02  # relative RMS difference within which the returned volumes are that iterate
+
+
+def _takes_grid(volumes: Callable[..., np.ndarray]) -> bool:
+    """Whether an iterate function takes a ``grid`` keyword (:data:`bench.core.plugins.Volumes`)."""
+    try:
+        return "grid" in inspect.signature(volumes).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def _digest(volumes: np.ndarray) -> str:
     return hashlib.blake2b(np.ascontiguousarray(volumes).view(np.uint8), digest_size=16).hexdigest()
 
@@ -268,6 +280,9 @@ class Monitor:
         # iterate so far, and the full-grid rows of the returned volumes and those iterates (oracle_rows()).
         self._best: dict[str, tuple[float, int, np.ndarray]] = {}
         self._full_rows: list[dict[str, float]] = []
+        # Iterates a method evaluated on the coarse grid itself (a field's ``volumes(grid=...)``): a small block
+        # mean of each, to find which of them the returned volumes are (final()).
+        self._fingerprints: dict[int, np.ndarray] = {}
 
     @classmethod
     def for_job(cls, metrics: Sequence[Any], problem: Problem, truth: Truth,
@@ -290,9 +305,15 @@ class Monitor:
     def __call__(self, iteration: int, volumes: Volumes) -> None:
         wall_s, cpu_s = self.elapsed()
         tic = (time.perf_counter(), time.process_time())
+        what = f"the iterate of iteration {iteration}"
         try:
+            if self.coarse is not None and callable(volumes) and _takes_grid(volumes):
+                grid = self.coarse.problem.eval_grid
+                stack = check_volumes(volumes(grid=grid), self.coarse.problem, what=f"{what} on the {grid.shape} grid")
+                self._record_coarse(int(iteration), wall_s, cpu_s, stack)
+                return
             stack = volumes() if callable(volumes) else volumes
-            stack = check_volumes(stack, self.evaluator.problem, what=f"the iterate of iteration {iteration}")
+            stack = check_volumes(stack, self.evaluator.problem, what=what)
             self._record(int(iteration), wall_s, cpu_s, stack)
         finally:
             self.scoring_wall_s += time.perf_counter() - tic[0]
@@ -304,11 +325,31 @@ class Monitor:
         else:
             scores = self.coarse.score(block_mean(stack, self.blocks))
             self._keep_best(iteration, stack, scores)
+        self._append(iteration, wall_s, cpu_s, scores)
+        self._scored[_digest(stack)] = (iteration, scores)
+        return scores
+
+    def _append(self, iteration: int, wall_s: float, cpu_s: float, scores: Scores) -> None:
         for instant, values in enumerate(scores.per_instant):
             self.rows.append({"iteration": iteration, "instant": instant, "wall_s": wall_s, "cpu_s": cpu_s,
                               **values})
-        self._scored[_digest(stack)] = (iteration, scores)
-        return scores
+
+    def _record_coarse(self, iteration: int, wall_s: float, cpu_s: float, stack: np.ndarray) -> None:
+        """An iterate the method evaluated on the coarse grid: scored there; only its fingerprint is kept."""
+        self._append(iteration, wall_s, cpu_s, self.coarse.score(stack))
+        self._fingerprints[iteration] = block_mean(stack, FINGERPRINT_BLOCKS)
+
+    def _returned_coarse_iterate(self, volumes: np.ndarray) -> int | None:
+        """The coarse-evaluated iterate whose fingerprint is nearest the returned volumes', within
+        :data:`FINGERPRINT_TOLERANCE` relative RMS difference (None: none is)."""
+        mine = block_mean(block_mean(volumes, self.blocks), FINGERPRINT_BLOCKS)
+        scale = float(np.sqrt(np.mean(mine.astype(np.float64) ** 2))) or 1.0
+        distances = {i: float(np.sqrt(np.mean((f.astype(np.float64) - mine) ** 2))) / scale
+                     for i, f in self._fingerprints.items() if f.shape == mine.shape}
+        if not distances:
+            return None
+        nearest = min(distances, key=distances.get)
+        return nearest if distances[nearest] <= FINGERPRINT_TOLERANCE else None
 
     def _keep_best(self, iteration: int, stack: np.ndarray, scores: Scores) -> None:
         """Keep the full-grid stack of the best coarse-scored iterate of every oracle target column."""
@@ -327,10 +368,14 @@ class Monitor:
         :attr:`returned_iteration` says which iterate of the history was returned. With the method's
         displacement field the returned stack is scored again with it; the history keeps the volumes' own
         scores (iterates carry no field), so the oracle columns compare like with like. With coarse iterate
-        scoring the returned volumes and the oracle's iterates are scored again on the eval grid."""
+        scoring the returned volumes and the oracle's iterates are scored again on the eval grid; returned
+        volumes that a field evaluated on the coarse grid before are found by their fingerprint."""
         found = self._scored.get(_digest(volumes))
+        coarse_iterate = self._returned_coarse_iterate(volumes) if found is None and self._fingerprints else None
         if found is not None:
             self.returned_iteration, scores = found
+        elif coarse_iterate is not None:  # scored on the eval grid below
+            self.returned_iteration = coarse_iterate
         else:
             wall_s, cpu_s = self.elapsed()
             self.returned_iteration = int(iteration)
@@ -352,8 +397,10 @@ class Monitor:
 
     def oracle_rows(self, history: pd.DataFrame) -> pd.DataFrame:
         """The scored iterates the oracle chooses among: the whole ``history`` when iterates are scored on the
-        eval grid, else the full-grid scores of the returned volumes and of each target's best coarse iterate."""
-        return history if self.coarse is None else pd.DataFrame(self._full_rows)
+        eval grid or were evaluated on the coarse grid by the method (a field: then the oracle and the returned
+        iterate are both coarse figures), else the full-grid scores of the returned volumes and of each target's
+        best coarse iterate."""
+        return history if self.coarse is None or self._fingerprints else pd.DataFrame(self._full_rows)
 
     def history(self, diagnostics: pd.DataFrame | None) -> pd.DataFrame:
         """The scored iterates joined with the method's own diagnostics (loss, residual) by iteration and instant."""

@@ -11,6 +11,12 @@ What stays on the full grid: the returned volumes (every result column), and the
 (:mod:`bench.scoring.oracle`): the best iterate of each target column on the coarse history is kept and scored
 again on the full grid, so the oracle columns compare full-grid scores only. The convergence history and the
 time-to-quality columns come from the coarse scores; the job's ``iterate_block`` column says the block side.
+
+A field (an iterate function with a ``grid`` keyword, :data:`bench.core.plugins.Volumes`) is asked for its
+iterate on the coarse grid itself: evaluating a neural field on 256³ points cost 9 s an instant, on 128³
+1.3 s. Its old iterates cannot be evaluated again on the full grid, so for such a job the oracle and the
+returned iterate are both read from the coarse history: the returned volumes are matched to the iterate whose
+fingerprint (block means of 4³ coarse voxels) lies within 2 % relative RMS of theirs.
 """
 
 from __future__ import annotations
