@@ -463,6 +463,20 @@ def test_a_grid_sweep_has_its_table_heat_map_and_times(tmp_path):
     assert any("No stored reconstruction volumes" in n for n in re.findall(r'<p class="note">(.*?)</p>', text))
 
 
+def test_a_repeated_study_gives_intervals_error_bars_and_a_verdict(tmp_path, drawn):
+    study = {"name": "budget", "title": "Budgets", "rows": "time_budget_s", "columns": None, "metric": "ssim",
+             "instant": 1}
+    points = [(method, {"time_budget_s": budget}, base + 0.01 * r)
+              for budget in (10.0, 30.0) for method, base in (("sart", 0.9), ("hash", 0.5 + budget / 100))
+              for r in range(3)]
+    text = write_report(write_sweep(tmp_path, "budget", study, points), tmp_path / "b.html").read_text()
+    body = text.split('<section class="study"', 1)[1].split("</section>", 1)[0]
+    assert "time_budget_s = 10.0: sart beats hash (P = 1.00), with SSIM (volume) 0.91 [0.9, 0.92]" in body
+    assert "0.91 [0.9, 0.92]" in re.findall(r"<tr>(.*?)</tr>", body)[1]  # the table: median [interval]
+    (lines,) = [f.axes[0] for f in drawn if f.axes[0].get_xlabel() == "time_budget_s" and f.axes[0].get_legend()]
+    assert len(lines.containers) == 2  # one error-bar set per method
+
+
 def test_a_view_sweep_orders_the_subsets_by_their_number_of_views(tmp_path):
     study = {"name": "views", "title": "Views", "rows": "views", "columns": None, "metric": "ssim", "instant": 0}
     subsets = ["1-19", "10", "9,10,11"]
