@@ -50,10 +50,7 @@ def field_grid(field: np.ndarray, grid: EvalGrid) -> EvalGrid:
 def sample_displacement(field: np.ndarray, grid: EvalGrid, points_um: np.ndarray) -> np.ndarray:
     """The field (nz, ny, nx, 3) on ``grid``'s box interpolated trilinearly at ``points_um`` (N, 3) (x, y, z) µm,
     (N, 3) µm; a point beyond the outermost voxel centres takes the value at the nearest one."""
-    own = field_grid(field, grid)
-    points = np.asarray(points_um, dtype=np.float64).reshape(-1, 3)
-    index = np.stack([(points[:, axis] - lo) / ((hi - lo) / n) - 0.5
-                      for axis, ((lo, hi), n) in enumerate(zip(own.bounds_um, own.shape[::-1]))])[::-1]  # z, y, x
+    index = field_grid(field, grid).voxel_coordinates(np.asarray(points_um, dtype=np.float64).reshape(-1, 3))
     return np.stack([ndimage.map_coordinates(field[..., c].astype(np.float64), index, order=1, mode="nearest")
                      for c in range(3)], axis=-1)
 

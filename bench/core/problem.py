@@ -37,6 +37,19 @@ class EvalGrid:
         lo, hi = self.bounds_um[i]
         return lo + (np.arange(n) + 0.5) * (hi - lo) / n
 
+    def fractional_index(self, axis: str, coordinate_um):
+        """Fractional voxel index of ``coordinate_um`` (µm, a number or an array) along ``'x'``, ``'y'`` or
+        ``'z'``: voxel centres at the integers."""
+        i = "xyz".index(axis)
+        lo, hi = self.bounds_um[i]
+        return (np.asarray(coordinate_um, dtype=np.float64) - lo) / (hi - lo) * self.shape[2 - i] - 0.5
+
+    def voxel_coordinates(self, points_um: np.ndarray) -> np.ndarray:
+        """Fractional (z, y, x) indices (3, ...) of points (..., 3) (x, y, z) µm, as
+        ``scipy.ndimage.map_coordinates`` takes them."""
+        points = np.asarray(points_um, dtype=np.float64)
+        return np.stack([self.fractional_index(axis, points[..., 2 - k]) for k, axis in enumerate("zyx")])
+
     @property
     def spacing_um(self) -> tuple[float, float, float]:
         """Voxel pitch (dx, dy, dz) in µm."""

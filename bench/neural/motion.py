@@ -20,12 +20,15 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from skimage.registration import phase_cross_correlation
 from torch import nn
 from torch.nn import functional as F
 
 from bench.core.errors import ParameterError
 from bench.core.problem import EvalGrid
 from bench.neural.field import NeuralField
+
+SUBPIXEL = 20  # upsampling of the cross-correlation peak: 1/20 px
 
 
 class MotionGrid(nn.Module):
@@ -140,19 +143,10 @@ class WarpedField(nn.Module):
 
 
 def _correlation_peak(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """Shift (rows, cols) in px, sub-pixel, with b(r) ≈ a(r − shift): the peak of their circular cross-correlation."""
-    a, b = a - a.mean(), b - b.mean()
-    corr = np.fft.ifft2(np.conj(np.fft.fft2(a)) * np.fft.fft2(b)).real
-    peak = np.unravel_index(int(np.argmax(corr)), corr.shape)
-    shift = []
-    for axis, index in enumerate(peak):
-        n = corr.shape[axis]
-        minus, centre, plus = (corr[tuple((index + o) % n if d == axis else peak[d] for d in range(2))]
-                               for o in (-1, 0, 1))
-        curvature = minus - 2 * centre + plus
-        offset = 0.5 * (minus - plus) / curvature if curvature < 0 else 0.0
-        shift.append(((index + n // 2) % n - n // 2) + float(np.clip(offset, -0.5, 0.5)))
-    return shift[0], shift[1]
+    """Shift (rows, cols) in px, sub-pixel (1/20 px), with b(r) ≈ a(r − shift): the peak of their cross-correlation
+    (``skimage.registration.phase_cross_correlation`` without normalisation, which returns −shift)."""
+    shift = phase_cross_correlation(a - a.mean(), b - b.mean(), upsample_factor=SUBPIXEL, normalization=None)[0]
+    return -float(shift[0]), -float(shift[1])
 
 
 def slab_shifts(volume_0: np.ndarray, volume_k: np.ndarray, grid: EvalGrid, nodes_z: int) -> np.ndarray:
@@ -160,7 +154,7 @@ def slab_shifts(volume_0: np.ndarray, volume_k: np.ndarray, grid: EvalGrid, node
 
     The volumes are averaged over z with the node's trilinear hat (the nodes
     span the box, the first and last on its faces), and the two means are
-    cross-correlated (FFT, 3-point parabolic sub-pixel peak). Lateral
+    cross-correlated (FFT, the peak upsampled to 1/20 px). Lateral
     variation within a slab is left to the joint fit.
     """
     if volume_0.shape != grid.shape or volume_k.shape != grid.shape:

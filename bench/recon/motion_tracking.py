@@ -98,9 +98,8 @@ def estimate_motion(volumes: np.ndarray, grid: EvalGrid, times_s: np.ndarray,
 
 def _sample(volume: np.ndarray, grid: EvalGrid, points_um: np.ndarray) -> np.ndarray:
     """``volume`` on ``grid`` interpolated trilinearly at ``points_um`` (..., 3) (x, y, z) µm, nearest beyond."""
-    index = [(points_um[..., a] - lo) / ((hi - lo) / n) - 0.5
-             for a, ((lo, hi), n) in enumerate(zip(grid.bounds_um, grid.shape[::-1]))]
-    return ndimage.map_coordinates(volume, index[::-1], order=1, mode="nearest").astype(np.float32)
+    return ndimage.map_coordinates(volume, grid.voxel_coordinates(points_um), order=1,
+                                   mode="nearest").astype(np.float32)
 
 
 def warp_back(later: np.ndarray, field: np.ndarray, grid: EvalGrid) -> np.ndarray:

@@ -109,8 +109,9 @@ class StudySection:
         sentences = []
         for key, row in sorted(values, key=lambda cell: (keys.index(cell[0]), value_order(cell[0], None)(cell[1]))):
             methods = values[key, row]
-            ranked = sorted(((median_interval(v), m) for m, v in methods.items() if median_interval(v).n),
-                            key=lambda item: item[0].median, reverse=column.better == "higher")
+            intervals = ((median_interval(v), m) for m, v in methods.items())
+            ranked = sorted(((i, m) for i, m in intervals if i.n), key=lambda item: item[0].median,
+                            reverse=column.better == "higher")
             if len(ranked) < 2:
                 continue
             (first, best), (second, runner) = ranked[:2]

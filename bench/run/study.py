@@ -192,6 +192,14 @@ def _names(data: dict[str, Any], key: str, path: Path) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _repeat(table: dict[str, Any], where: str) -> int:
+    """``table``'s ``repeat`` (default 1), a whole number ≥ 1; StudyError naming ``where`` otherwise."""
+    repeat = table.get("repeat", 1)
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+        raise StudyError(f"{where} repeat = {repeat!r} must be a whole number ≥ 1 of repetitions")
+    return repeat
+
+
 def load_study(path: str | Path) -> Study:
     """Read and validate a study TOML file (what the file alone decides; see the module docstring)."""
     path = Path(path)
@@ -227,9 +235,7 @@ def load_study(path: str | Path) -> Study:
         if key is not None and key not in grid:
             raise StudyError(f"study file {path}: {option} = {key!r} is not a key of [grid]; choose one of "
                              f"{', '.join(repr(k) for k in grid)}")
-    repeat = data.get("repeat", 1)
-    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
-        raise StudyError(f"study file {path}: repeat = {repeat!r} must be a whole number ≥ 1 of repetitions")
+    repeat = _repeat(data, f"study file {path}:")
     profiles = data.get("profiles", {})
     if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
         raise StudyError(f"study file {path}: [profiles] holds one table per profile, e.g. [profiles.quick]")
@@ -239,9 +245,7 @@ def load_study(path: str | Path) -> Study:
         if unknown:
             raise StudyError(f"{where} has {unknown}; it may hold repeat, [profiles.{profile}.fixed] and "
                              f"[profiles.{profile}.grid]")
-        value = changes.get("repeat", 1)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise StudyError(f"{where} repeat = {value!r} must be a whole number ≥ 1")
+        _repeat(changes, where)
         for table, known in (("fixed", fixed), ("grid", grid)):
             for key, value in changes.get(table, {}).items():
                 if key not in known:

@@ -26,14 +26,6 @@ PROFILE_Z_UM = (-700.0, 0.0, 700.0)
 PROFILE_NORMALISATION = "percentile"
 
 
-def _index(grid: EvalGrid, axis: str, coordinate_um):
-    """Fractional voxel index of ``coordinate_um`` along ``axis`` (voxel centres at integers)."""
-    i = "xyz".index(axis)
-    lo, hi = grid.bounds_um[i]
-    n = grid.shape[2 - i]
-    return (coordinate_um - lo) / (hi - lo) * n - 0.5
-
-
 def line_profile_x(volume: np.ndarray, grid: EvalGrid, *, y_um: float, z_um: float) -> tuple[np.ndarray, np.ndarray]:
     """Intensity along x at (``y_um``, ``z_um``), bilinear in y and z.
 
@@ -41,7 +33,7 @@ def line_profile_x(volume: np.ndarray, grid: EvalGrid, *, y_um: float, z_um: flo
     values are NaN when (y, z) lies outside the grid's box.
     """
     x_um = grid.axis_um("x")
-    iz, iy = _index(grid, "z", z_um), _index(grid, "y", y_um)
+    iz, iy = grid.fractional_index("z", z_um), grid.fractional_index("y", y_um)
     nz, ny, nx = grid.shape
     if not (-0.5 <= iz <= nz - 0.5 and -0.5 <= iy <= ny - 0.5):
         return x_um, np.full(nx, np.nan)
@@ -57,8 +49,8 @@ def line_profile_z(volume: np.ndarray, grid: EvalGrid, centre_um) -> tuple[np.nd
     """
     z_um = grid.axis_um("z")
     x_um, y_um = centre_um(z_um)
-    coords = np.stack([np.arange(len(z_um), dtype=float), _index(grid, "y", np.asarray(y_um)),
-                       _index(grid, "x", np.asarray(x_um))])
+    coords = np.stack([np.arange(len(z_um), dtype=float), grid.fractional_index("y", y_um),
+                       grid.fractional_index("x", x_um)])
     return z_um, ndimage.map_coordinates(volume, coords, output=np.float64, order=1, mode="constant", cval=0.0)
 
 
