@@ -79,7 +79,7 @@ def test_one_at_a_time_varies_a_single_key():
 def test_a_profile_replaces_the_values_of_its_keys():
     study = load_study(ROOT / "studies" / "verdict.toml")
     quick, paper = study.for_profile("quick"), study.for_profile("paper")
-    assert quick.grid["time_budget_s"] == [10.0, 30.0] and paper.grid["time_budget_s"] == [60.0, 300.0, 1200.0]
+    assert quick.grid["time_budget_s"] == [10.0, 30.0] and paper.grid["time_budget_s"] == [60.0, 300.0]
     assert quick.fixed["hash.rays"] == 768 and paper.fixed["hash.rays"] == 1024
     assert quick.grid["poiseuille.photons_peak"] == [100.0] and paper.grid["poiseuille.preset"] == ["low_light"]
 
@@ -100,6 +100,39 @@ def test_a_shared_budget_reaches_every_method_that_declares_it(tmp_path):
     assert len(zsmear) == 2 and len(set(zsmear)) == 1  # a baseline has no budget: one job for both points
 
 
+def test_seeds_go_to_the_operating_point_and_one_to_each_varied_point(tmp_path):
+    from bench.core import registry
+
+    path = _study(tmp_path, """
+        methods = ["sart"]
+        datasets = ["poiseuille"]
+        mode = "one_at_a_time"
+        repeat = 3
+        repeat_varied = 1
+        [fixed]
+        time_budget_s = 60
+        "poiseuille.preset" = "lab"
+        [grid]
+        time_budget_s = [60, 300]
+        "poiseuille.photons_peak" = [100.0]
+        """)
+    planned = sweep.plan_sweep(load_study(path), profile="quick", device="cpu", registry=registry.default_registry())
+    runs = {}
+    for p in planned:
+        runs.setdefault(json.dumps(p.labels, sort_keys=True), []).append(p.job.repeat)
+    assert runs == {'{"time_budget_s": 60}': [0, 1, 2], '{"time_budget_s": 300}': [0],
+                    '{"poiseuille.photons_peak": 100.0}': [0]}
+    assert load_study(path).for_profile("quick").repeat_varied == 1
+
+
+def test_a_profile_stops_sweeping_a_key_with_an_empty_list(tmp_path):
+    quick = load_study(ROOT / "studies" / "verdict.toml").for_profile("quick")
+    assert "poiseuille.preset" not in quick.grid and quick.fixed["poiseuille.preset"] == "lab"
+    path = _study(tmp_path, TINY + "\n[profiles.quick.grid]\n'sart.relaxation' = []\n")
+    with pytest.raises(StudyError, match="removes columns = 'sart.relaxation'"):
+        load_study(path)
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -113,6 +146,8 @@ def test_a_shared_budget_reaches_every_method_that_declares_it(tmp_path):
          "'sart.relaxation'=[1.0]", "adds no keys"),
         ("methods=['sart']\ndatasets=['poiseuille']\n[grid]\n'sart.iterations'=[1]\n[profiles.quick]\nrepeat=0",
          "repeat = 0"),
+        ("methods=['sart']\ndatasets=['poiseuille']\nrepeat_varied=1.5\n[grid]\n'sart.iterations'=[1]",
+         "repeat_varied = 1.5"),
     ],
 )
 def test_bad_study_files(tmp_path, text, message, capsys):

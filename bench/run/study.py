@@ -10,6 +10,7 @@ A study file (see ``studies/``) holds::
     instant = 1                     # instant shown in the table (thesis studies use t = 0.1 s)
     rows = "hash.levels"            # table rows; optional "columns" for a 2-D table
     repeat = 3                      # optional: every point 3 times with redrawn seeds (bench.run.repetition)
+    repeat_varied = 1               # optional: points that move a key off its [fixed] value, once (default: repeat)
 
     [fixed]                         # overrides shared by every point
     "hash.iterations" = 4000
@@ -18,9 +19,15 @@ A study file (see ``studies/``) holds::
     "hash.levels" = [4, 8, 12, 16, 20]
     "hash.features" = [1, 2, 4, 8]
 
-A ``[profiles.<profile>]`` table replaces, at that ``--profile``, ``repeat``
-and, in its ``fixed`` and ``grid`` tables, values of keys of ``[fixed]`` and
-``[grid]`` (e.g. shorter budgets at quick size): :meth:`Study.for_profile`.
+``repeat_varied`` lets a costly study put its seeds where the headline is: in
+``one_at_a_time`` mode the point whose swept value equals its ``[fixed]``
+value (the operating point) runs ``repeat`` times, and every point that moves
+a key away from it runs ``repeat_varied`` times.
+
+A ``[profiles.<profile>]`` table replaces, at that ``--profile``, ``repeat``,
+``repeat_varied`` and, in its ``fixed`` and ``grid`` tables, values of keys of ``[fixed]`` and
+``[grid]`` (e.g. shorter budgets at quick size; an empty list: that key is
+not swept at that profile): :meth:`Study.for_profile`.
 
 ``time_budget_s`` is the wall-clock budget shared by every method of the
 study: it becomes ``<method>.time_budget_s`` of each method that declares
@@ -51,7 +58,7 @@ from bench.core.errors import BenchError
 from bench.core.geometry import FIMicGeometry, parse_views
 
 TOP_LEVEL_KEYS = {"title", "methods", "datasets", "mode", "metric", "instant", "rows", "columns",
-                  "fixed", "grid", "description", "repeat", "profiles"}
+                  "fixed", "grid", "description", "repeat", "repeat_varied", "profiles"}
 MODES = ("grid", "one_at_a_time")
 PROBLEM = "problem"
 BUDGET = "time_budget_s"
@@ -72,6 +79,7 @@ class StudyPoint:
     overrides: dict[str, Any]
     views: tuple[int, ...] | None = None
     labels: dict[str, Any] = field(default_factory=dict)
+    repeat: int = 1
 
 
 def dataset_instants(params: Any) -> int | None:
@@ -100,16 +108,25 @@ class Study:
     grid: dict[str, list[Any]]
     path: Path
     repeat: int = 1
-    """Repetitions of every point (:mod:`bench.run.repetition`)."""
+    """Repetitions of every point (:mod:`bench.run.repetition`) that keeps the ``[fixed]`` values."""
+    repeat_varied: int | None = None
+    """Repetitions of a point that moves a key off its ``[fixed]`` value (None: ``repeat``)."""
     profiles: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Per profile: ``repeat``, and ``fixed`` and ``grid`` tables of values that replace those of the same keys."""
 
     def for_profile(self, profile: str) -> "Study":
         """The study as it runs at ``profile``: its ``[profiles.<profile>]`` values in place."""
         changes = self.profiles.get(profile, {})
-        return dataclasses.replace(self, fixed={**self.fixed, **changes.get("fixed", {})},
-                                   grid={**self.grid, **changes.get("grid", {})},
-                                   repeat=changes.get("repeat", self.repeat))
+        grid = {key: values for key, values in {**self.grid, **changes.get("grid", {})}.items() if values}
+        return dataclasses.replace(self, fixed={**self.fixed, **changes.get("fixed", {})}, grid=grid,
+                                   repeat=changes.get("repeat", self.repeat),
+                                   repeat_varied=changes.get("repeat_varied", self.repeat_varied))
+
+    def repeats(self, combo: dict[str, Any]) -> int:
+        """Repetitions of the point of swept values ``combo``: ``repeat`` where every value is its ``[fixed]``
+        value, ``repeat_varied`` (default ``repeat``) where one moves away from it."""
+        varied = any(key not in self.fixed or self.fixed[key] != value for key, value in combo.items())
+        return self.repeat_varied if varied and self.repeat_varied is not None else self.repeat
 
     def error(self, text: str) -> StudyError:
         return StudyError(f"study file {self.path}: {text}")
@@ -152,7 +169,8 @@ class Study:
                     mine = {k: v for k, v in values.items() if k.split(".", 1)[0] in {method, dataset, *shared}}
                     if budget is not None and method in budgeted:
                         mine.setdefault(f"{method}.{BUDGET}", budget)
-                    out.append(StudyPoint(method, dataset, mine, views, labels=dict(combo)))
+                    out.append(StudyPoint(method, dataset, mine, views, labels=dict(combo),
+                                          repeat=self.repeats(combo)))
         return out
 
     def check_plugins(self, known: dict[str, list[str]]) -> None:
@@ -192,11 +210,14 @@ def _names(data: dict[str, Any], key: str, path: Path) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _repeat(table: dict[str, Any], where: str) -> int:
-    """``table``'s ``repeat`` (default 1), a whole number ≥ 1; StudyError naming ``where`` otherwise."""
-    repeat = table.get("repeat", 1)
+def _repeat(table: dict[str, Any], where: str, key: str = "repeat") -> int | None:
+    """``table``'s ``key`` (``repeat``, default 1; ``repeat_varied``, default None), a whole number ≥ 1;
+    StudyError naming ``where`` otherwise."""
+    repeat = table.get(key, 1 if key == "repeat" else None)
+    if repeat is None:
+        return None
     if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
-        raise StudyError(f"{where} repeat = {repeat!r} must be a whole number ≥ 1 of repetitions")
+        raise StudyError(f"{where} {key} = {repeat!r} must be a whole number ≥ 1 of repetitions")
     return repeat
 
 
@@ -236,23 +257,29 @@ def load_study(path: str | Path) -> Study:
             raise StudyError(f"study file {path}: {option} = {key!r} is not a key of [grid]; choose one of "
                              f"{', '.join(repr(k) for k in grid)}")
     repeat = _repeat(data, f"study file {path}:")
+    repeat_varied = _repeat(data, f"study file {path}:", "repeat_varied")
     profiles = data.get("profiles", {})
     if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
         raise StudyError(f"study file {path}: [profiles] holds one table per profile, e.g. [profiles.quick]")
     for profile, changes in profiles.items():
         where = f"study file {path}: [profiles.{profile}]"
-        unknown = sorted(set(changes) - {"repeat", "fixed", "grid"})
+        unknown = sorted(set(changes) - {"repeat", "repeat_varied", "fixed", "grid"})
         if unknown:
-            raise StudyError(f"{where} has {unknown}; it may hold repeat, [profiles.{profile}.fixed] and "
-                             f"[profiles.{profile}.grid]")
+            raise StudyError(f"{where} has {unknown}; it may hold repeat, repeat_varied, "
+                             f"[profiles.{profile}.fixed] and [profiles.{profile}.grid]")
         _repeat(changes, where)
+        _repeat(changes, where, "repeat_varied")
         for table, known in (("fixed", fixed), ("grid", grid)):
             for key, value in changes.get(table, {}).items():
                 if key not in known:
                     raise StudyError(f"{where} {table}: {key!r} is not a key of [{table}]; a profile replaces "
                                      "values, it adds no keys")
-                if table == "grid" and (not isinstance(value, list) or not value):
-                    raise StudyError(f"{where} grid: {key!r} must be a non-empty list")
+                if table == "grid" and not isinstance(value, list):
+                    raise StudyError(f"{where} grid: {key!r} must be a list (an empty one: not swept at {profile})")
+        kept = [key for key in grid if changes.get("grid", {}).get(key, grid[key])]
+        for option, key in (("rows", rows), ("columns", columns)):
+            if key is not None and key not in kept:
+                raise StudyError(f"{where} grid: an empty list removes {option} = {key!r}; keep its values")
     if columns is not None and columns == rows:
         raise StudyError(f"study file {path}: rows and columns are both {rows!r}; give columns another key")
     return Study(
@@ -269,5 +296,6 @@ def load_study(path: str | Path) -> Study:
         grid={k: list(v) for k, v in grid.items()},
         path=path,
         repeat=repeat,
+        repeat_varied=repeat_varied,
         profiles={k: dict(v) for k, v in profiles.items()},
     )

@@ -65,7 +65,7 @@ def plan_sweep(study: Study, *, profile: str, device: str, registry: plugin_regi
         try:
             plan = make_plan(registry, methods=point.method, datasets=point.dataset, profile=profile,
                              assignments=list(assignments), views=point.views, device=device,
-                             calibration=calibration, imaging=imaging, data_root=data_root, repeat=study.repeat)
+                             calibration=calibration, imaging=imaging, data_root=data_root, repeat=point.repeat)
         except BenchError as exc:
             raise study.error(f"point {point.method} on {point.dataset} {point.labels}: {exc}") from None
         instants = dataset_instants(plan.datasets[0].params)
