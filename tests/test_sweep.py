@@ -81,7 +81,7 @@ def test_a_profile_replaces_the_values_of_its_keys():
     quick, paper = study.for_profile("quick"), study.for_profile("paper")
     assert quick.grid["time_budget_s"] == [10.0, 30.0] and paper.grid["time_budget_s"] == [60.0, 300.0]
     assert quick.fixed["hash.rays"] == 768 and paper.fixed["hash.rays"] == 1024
-    assert quick.grid["poiseuille.photons_peak"] == [100.0] and paper.grid["poiseuille.preset"] == ["low_light"]
+    assert "poiseuille.photons_peak" not in quick.grid and paper.grid["poiseuille.photons_peak"] == [100.0]
 
 
 def test_a_shared_budget_reaches_every_method_that_declares_it(tmp_path):
@@ -127,7 +127,7 @@ def test_seeds_go_to_the_operating_point_and_one_to_each_varied_point(tmp_path):
 
 def test_a_profile_stops_sweeping_a_key_with_an_empty_list(tmp_path):
     quick = load_study(ROOT / "studies" / "verdict.toml").for_profile("quick")
-    assert "poiseuille.preset" not in quick.grid and quick.fixed["poiseuille.preset"] == "lab"
+    assert "poiseuille.photons_peak" not in quick.grid and quick.grid["poiseuille.preset"] == ["low_light"]
     path = _study(tmp_path, TINY + "\n[profiles.quick.grid]\n'sart.relaxation' = []\n")
     with pytest.raises(StudyError, match="removes columns = 'sart.relaxation'"):
         load_study(path)
