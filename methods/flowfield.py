@@ -11,8 +11,9 @@ stopping rule (held-out pixels, ``holdout_patience``, best weights restored):
 
 1. ``scalar_iterations`` of a hash field (the ``hash`` method's) for each
    instant alone, on that instant's images. Their volumes start the motion:
-   per z-node the cross-correlation of the two instants' z-slab means
-   (:func:`bench.neural.motion.slab_shifts`; ``motion_init = "zero"`` starts
+   per z-node the cross-correlation of the two instants' z-slab means, a
+   node with a weak peak or an outlier among its neighbours interpolated
+   from the others (:func:`bench.neural.motion.slab_shifts`; ``motion_init = "zero"`` starts
    from d = 0 instead), and instant 0's field starts E₀.
 2. ``iterations`` of the warped field, E₀, d_k and s_k together, at
    ``joint_learning_rate``; the motion moves by about
@@ -113,7 +114,7 @@ class FlowField(Method):
         scalar, first_volumes = fits[0][0], np.concatenate([f.volumes for _, f in fits])
         motion = MotionGrid(problem.n_instants - 1, tuple(p.motion_shape), problem.eval_grid.bounds_um,
                             p.motion_unit_um, p.bending)
-        start_um = self.starting_motion(first_volumes, problem.eval_grid)
+        start_um, replaced = self.starting_motion(first_volumes, problem.eval_grid)
         motion.set_um(start_um)
         times = torch.tensor(normalised_times(problem.times_s), dtype=torch.float32)
         # E₀ was fitted to instant 0's images over their own maximum; the joint fit divides by the maximum of all
@@ -130,6 +131,7 @@ class FlowField(Method):
         info = {**second.info, "scalar_stage": [_prefixed(f.info) for _, f in fits],
                 "signal_ratios": [float(s) for s in warped.ratios.detach()],
                 "starting_motion_um": start_um[:, :2, :, 0, 0].tolist(),
+                "starting_motion_replaced_nodes": replaced.sum(axis=1).tolist(),
                 "inversion_residual_um": residual, "displacement_grid": list(grid.shape)}
         info["train_s"] = sum(f.info["train_s"] for _, f in fits) + second.info["train_s"]
         info["eval_s"] = sum(f.info["eval_s"] for _, f in fits) + second.info["eval_s"]
@@ -137,15 +139,17 @@ class FlowField(Method):
                               iterations=offset + second.iterations, device=second.device, info=info,
                               displacement_um=displacement)
 
-    def starting_motion(self, volumes: np.ndarray, grid: EvalGrid) -> np.ndarray:
-        """Control values (n_instants − 1, 3, gz, gy, gx) µm from stage 1's volumes: slab shifts, dz = 0."""
+    def starting_motion(self, volumes: np.ndarray, grid: EvalGrid) -> tuple[np.ndarray, np.ndarray]:
+        """Control values (n_instants − 1, 3, gz, gy, gx) µm from stage 1's volumes (slab shifts, dz = 0) and
+        the z-nodes whose slab shift was replaced (bool, n_instants − 1 × gz)."""
         gz, gy, gx = self.params.motion_shape
         start = np.zeros((len(volumes) - 1, 3, gz, gy, gx))
+        replaced = np.zeros((len(volumes) - 1, gz), dtype=bool)
         if self.params.motion_init == "correlation":
             for k in range(1, len(volumes)):
-                shifts = slab_shifts(volumes[0], volumes[k], grid, gz)
+                shifts, replaced[k - 1] = slab_shifts(volumes[0], volumes[k], grid, gz)
                 start[k - 1, :2] = shifts.T[:, :, None, None]
-        return start
+        return start, replaced
 
 
 def _offset_progress(progress: Callable[[int, int], None] | None, offset: int, total: int

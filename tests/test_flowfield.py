@@ -9,7 +9,8 @@ import torch
 from bench.core.errors import ParameterError
 from bench.core.problem import EvalGrid
 from bench.core.registry import discover, ROOT
-from bench.neural.motion import MotionGrid, WarpedField, bending_energy, forward_displacements, slab_shifts
+from bench.neural.motion import (MotionGrid, WarpedField, bending_energy, forward_displacements, median_outliers,
+                                slab_shifts)
 from test_training import BEAMLETS_UM, SHIFT_UM, TINY, tiny_case
 
 BOX = ((-768.0, 768.0), (-768.0, 768.0), (-900.0, 900.0))
@@ -84,13 +85,55 @@ def test_slab_shifts_recover_a_depth_dependent_shift_of_a_volume():
                    for x, y in ((-300.0, 200.0), (250.0, -100.0)))
 
     moved = blobs(shift(points[..., 2]))
-    found = slab_shifts(blobs(0.0), moved, grid, 5)
+    found, replaced = slab_shifts(blobs(0.0), moved, grid, 5)
     nodes = np.linspace(-900, 900, 5)
     # The hat-weighted slab mean of a curved shift is its local average: within 4 µm (a sixth of a voxel) of it.
     np.testing.assert_allclose(found[1:-1, 0], shift(nodes[1:-1]), atol=4.0)
     np.testing.assert_allclose(found[:, 1], 0.0, atol=0.5)
+    assert not replaced.any()
     with pytest.raises(ParameterError):
         slab_shifts(blobs(0.0)[1:], moved, grid, 5)
+
+
+def test_a_slab_whose_tags_left_it_takes_its_neighbours_shift():
+    """The stagnation jet carries the beamlets' upper ends out of the top slabs: there the later volume holds
+    only noise, whose correlation peak lies anywhere; the node is replaced by its neighbours' shift."""
+    grid = EvalGrid((16, 48, 48), BOX)
+    points = grid.points_um()
+
+    def beamlets(dx):
+        return sum(np.exp(-((points[..., 0] - x - dx) ** 2 + (points[..., 1] - y) ** 2) / (2 * 40.0**2))
+                   for x, y in ((-300.0, 200.0), (250.0, -100.0), (0.0, 350.0)))
+
+    later = beamlets(50.0) * (points[..., 2] < 500.0)
+    later += 0.02 * np.random.default_rng(0).standard_normal(grid.shape) * (points[..., 2] >= 500.0)
+    found, replaced = slab_shifts(beamlets(0.0), later, grid, 9)
+    assert replaced.tolist() == [False] * 7 + [True] * 2
+    np.testing.assert_allclose(found[:, 0], 50.0, atol=2.0)
+    np.testing.assert_allclose(found[:, 1], 0.0, atol=2.0)
+
+
+def test_a_spreading_grid_of_beamlets_is_not_matched_to_itself_one_spacing_away():
+    """The stagnation jet's 3 × 2 beamlets, 500 µm apart in a 1536 µm box, spread radially by 36 µm: a circular
+    correlation matched them to themselves shifted by one spacing, wrapped around (−511 µm at every node)."""
+    grid = EvalGrid((8, 48, 48), BOX)
+    points = grid.points_um()
+
+    def beamlets(spread):
+        return sum(np.exp(-((points[..., 0] - x * spread) ** 2 + (points[..., 1] - y * spread) ** 2) / (2 * 38.0**2))
+                   for x in (-500.0, 0.0, 500.0) for y in (-250.0, 250.0))
+
+    found, replaced = slab_shifts(beamlets(1.0), beamlets(1.072), grid, 5)
+    np.testing.assert_allclose(found, 0.0, atol=3.0)
+    assert not replaced.any()
+
+
+def test_the_median_test_flags_a_lone_outlier_and_not_a_smooth_profile():
+    smooth = np.stack([np.linspace(0, 4, 9), np.zeros(9)], axis=1)
+    assert not median_outliers(smooth, np.ones(9, dtype=bool)).any()
+    jumped = smooth.copy()
+    jumped[4, 1] = 12.0
+    assert np.flatnonzero(median_outliers(jumped, np.ones(9, dtype=bool))).tolist() == [4]
 
 
 @pytest.fixture(scope="module")

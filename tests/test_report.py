@@ -477,6 +477,30 @@ def test_a_repeated_study_gives_intervals_error_bars_and_a_verdict(tmp_path, dra
     assert len(lines.containers) == 2  # one error-bar set per method
 
 
+def test_a_verdict_study_opens_with_error_against_wall_time_and_against_photons(tmp_path, drawn):
+    study = {"name": "verdict", "title": "Verdict", "rows": "time_budget_s", "columns": None, "metric": "ssim",
+             "instant": 1}
+    labels = [{"time_budget_s": 10.0}, {"time_budget_s": 30.0}, {"poiseuille.photons_peak": 100.0}]
+    points = [(method, point, base - (0.2 if "poiseuille.photons_peak" in point else 0.0) + 0.01 * r)
+              for point in labels for method, base in (("sart", 0.9), ("hash", 0.6)) for r in range(3)]
+
+    def extra(method, point, instant):
+        photons = point.get("poiseuille.photons_peak", 1.0e4)
+        return {"params": json.dumps({"time_budget_s": point.get("time_budget_s", 10.0)}),
+                "dataset_params": json.dumps({"camera": True, "photons_peak": photons})}
+
+    text = write_report(write_sweep(tmp_path, "verdict", study, points, extra=extra), tmp_path / "v.html").read_text()
+    body = text.split('<section class="study"', 1)[1].split("</section>", 1)[0]
+    assert body.index("against wall time") < body.index("against the photon budget") < body.index("against time_budget_s")
+    timed = [f.axes[0] for f in drawn if f.axes[0].get_xlabel().startswith("wall time per job (s; median")][-1]
+    photons = [f.axes[0] for f in drawn if f.axes[0].get_xlabel().startswith("photons per pixel")][-1]
+    assert len(timed.containers) == 2 and len(photons.containers) == 2  # error bars per method
+    # the photon figure: the 10 s operating point (10⁴ photons) and the 10² photon point, not the 30 s budget
+    lines = {line.get_label(): line for line in photons.get_lines() if line.get_label() in ("sart", "hash")}
+    assert [list(lines[m].get_xdata()) for m in ("sart", "hash")] == [[100.0, 1.0e4]] * 2
+    assert [round(y, 2) for y in lines["sart"].get_ydata()] == [0.71, 0.91]  # sart's medians
+
+
 def test_a_view_sweep_orders_the_subsets_by_their_number_of_views(tmp_path):
     study = {"name": "views", "title": "Views", "rows": "views", "columns": None, "metric": "ssim", "instant": 0}
     subsets = ["1-19", "10", "9,10,11"]

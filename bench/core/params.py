@@ -9,6 +9,9 @@ from typing import Any, Mapping
 
 from bench.core.errors import ParameterError
 
+BUDGET = "time_budget_s"
+"""The parameter of a wall-clock budget, s, that every iterative method declares (a study's shared key)."""
+
 
 def _coerce(value: Any, kind: Any, name: str) -> Any:
     """Convert ``value`` (often CLI text) to the annotated type ``kind``."""

@@ -11,7 +11,7 @@ decay; s₀ = 1, d₀ = 0). Diffusion is not modelled: a tag that widens between
 instants is explained by E₀ only as well as one E₀ serves every instant.
 
 :func:`slab_shifts` gives a starting motion from two reconstructed volumes
-(the cross-correlation of z-slab means), :func:`forward_displacements` turns
+(the cross-correlation of z-slab means, weak peaks and outliers replaced), :func:`forward_displacements` turns
 the backward maps into the forward pair displacements a
 :class:`bench.core.problem.Reconstruction` reports.
 """
@@ -142,20 +142,63 @@ class WarpedField(nn.Module):
         return self.scalar(points_um - shift, torch.zeros_like(t)) * (self.level * self.ratios[instant])
 
 
-def _correlation_peak(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """Shift (rows, cols) in px, sub-pixel (1/20 px), with b(r) ≈ a(r − shift): the peak of their cross-correlation
-    (``skimage.registration.phase_cross_correlation`` without normalisation, which returns −shift)."""
-    shift = phase_cross_correlation(a - a.mean(), b - b.mean(), upsample_factor=SUBPIXEL, normalization=None)[0]
-    return -float(shift[0]), -float(shift[1])
+def _correlation_peak(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+    """Shift (rows, cols) in px, sub-pixel (1/20 px), with b(r) ≈ a(r − shift), and the normalised correlation
+    at the peak (0-1).
+
+    Both images, less their means, are zero-padded to twice their size, so the correlation is linear, not
+    circular: a regular grid of beamlets that spans the box (the datasets' 3 × 2 grid, 500 µm apart in a
+    1536 µm box) otherwise matches itself shifted by one spacing, wrapped around, better than a radially
+    spreading copy of itself unshifted. ``skimage.registration.phase_cross_correlation`` without
+    normalisation returns −shift and the translation-invariant error √(1 − r²).
+    """
+    padded = [np.pad(image - image.mean(), [(0, n) for n in image.shape]) for image in (a, b)]
+    shift, error, _ = phase_cross_correlation(*padded, upsample_factor=SUBPIXEL, normalization=None)
+    return -float(shift[0]), -float(shift[1]), float(np.sqrt(max(0.0, 1.0 - float(error) ** 2)))
 
 
-def slab_shifts(volume_0: np.ndarray, volume_k: np.ndarray, grid: EvalGrid, nodes_z: int) -> np.ndarray:
-    """(dx, dy) µm (nodes_z, 2) that carry ``volume_0`` onto ``volume_k`` ([z, y, x] on ``grid``), per z-node.
+def median_outliers(shifts_px: np.ndarray, valid: np.ndarray, *, threshold: float = 2.0, noise_px: float = 0.1,
+                    reach: int = 2) -> np.ndarray:
+    """Nodes (bool, n) whose shift fails the normalised median test along the node axis among the ``valid``
+    nodes of ``shifts_px`` (n, 2) px, neighbours within ``reach`` nodes: the residual from the neighbours'
+    median over their median absolute deviation + ``noise_px`` above ``threshold`` (Westerweel & Scarano 2005,
+    *Exp. Fluids* 39). A node with neighbours on one side only (an end of the axis) is compared with the
+    linear extrapolation of its two nearest ones, over their difference + ``noise_px``, so that a linear
+    profile passes."""
+    index = np.flatnonzero(valid)
+    out = np.zeros(len(shifts_px), dtype=bool)
+    for n in index:
+        left = [m for m in index[::-1] if n - reach <= m < n]
+        right = [m for m in index if n < m <= n + reach]
+        if left and right:
+            neighbours = shifts_px[left + right]
+            median = np.median(neighbours, axis=0)
+            spread = np.median(np.abs(neighbours - median), axis=0)
+            residual = np.abs(shifts_px[n] - median) / (spread + noise_px)
+        elif len(side := left or right) >= 2:
+            a, b = side[0], side[1]  # the nearest, then the next
+            step = shifts_px[a] - shifts_px[b]
+            residual = np.abs(shifts_px[n] - (shifts_px[a] + step * (n - a) / (a - b))) / (np.abs(step) + noise_px)
+        else:
+            continue
+        out[n] = bool(np.any(residual > threshold))
+    return out
+
+
+def slab_shifts(volume_0: np.ndarray, volume_k: np.ndarray, grid: EvalGrid, nodes_z: int, *,
+                min_correlation: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """(dx, dy) µm (nodes_z, 2) that carry ``volume_0`` onto ``volume_k`` ([z, y, x] on ``grid``), per z-node,
+    and which nodes were replaced (bool, nodes_z).
 
     The volumes are averaged over z with the node's trilinear hat (the nodes
     span the box, the first and last on its faces), and the two means are
-    cross-correlated (FFT, the peak upsampled to 1/20 px). Lateral
-    variation within a slab is left to the joint fit.
+    cross-correlated (FFT, the peak upsampled to 1/20 px). A node is replaced
+    when its peak's normalised correlation is below ``min_correlation`` (its
+    slab lost its tags, e.g. beamlet ends carried out of it by the flow, so
+    the peak is anywhere) or it fails the normalised median test against its
+    neighbours; replaced nodes take the linear interpolation of the kept
+    ones along z (0 if none is kept). Lateral variation within a slab is left
+    to the joint fit.
     """
     if volume_0.shape != grid.shape or volume_k.shape != grid.shape:
         raise ParameterError(f"volumes {volume_0.shape} and {volume_k.shape} are not on the grid {grid.shape}")
@@ -164,12 +207,18 @@ def slab_shifts(volume_0: np.ndarray, volume_k: np.ndarray, grid: EvalGrid, node
     step = (z_hi - z_lo) / (nodes_z - 1)
     z = grid.axis_um("z")
     dx_um, dy_um = grid.spacing_um[:2]
-    out = np.zeros((nodes_z, 2))
+    shifts_px, correlation = np.zeros((nodes_z, 2)), np.zeros(nodes_z)
     for n, node in enumerate(nodes):
         hat = np.clip(1 - np.abs(z - node) / step, 0, None)[:, None, None]
-        rows, cols = _correlation_peak((hat * volume_0).sum(0), (hat * volume_k).sum(0))
-        out[n] = cols * dx_um, rows * dy_um
-    return out
+        rows, cols, correlation[n] = _correlation_peak((hat * volume_0).sum(0), (hat * volume_k).sum(0))
+        shifts_px[n] = cols, rows
+    kept = correlation >= min_correlation
+    kept &= ~median_outliers(shifts_px, kept)
+    out = np.zeros((nodes_z, 2))
+    if kept.any():
+        for axis in range(2):
+            out[:, axis] = np.interp(nodes, nodes[kept], shifts_px[kept, axis])
+    return out * np.array([dx_um, dy_um]), ~kept
 
 
 @torch.no_grad()

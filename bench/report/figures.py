@@ -523,6 +523,54 @@ def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, me
     return png(fig)
 
 
+@dataclass(frozen=True)
+class Line:
+    """One method's line of :func:`verdict_lines`: x values (e.g. s or photons), the medians of the metric and
+    the bounds of their 95 % intervals (NaN: none), in x order."""
+
+    label: str
+    colour: str
+    baseline: bool
+    x: Sequence[float]
+    y: Sequence[float]
+    low: Sequence[float]
+    high: Sequence[float]
+
+
+def verdict_lines(lines: Sequence[Line], *, x_label: str, metric: str, log_x: bool = True) -> bytes:
+    """``metric`` against a measured x (wall time, photon budget), one line per method with its intervals as
+    error bars, baselines dashed and hollow; a y axis spanning more than a factor 10 is logarithmic."""
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.subplots()
+    values = []
+    for line in lines:
+        x, y = np.asarray(line.x, dtype=float), np.asarray(line.y, dtype=float)
+        low, high = np.asarray(line.low, dtype=float), np.asarray(line.high, dtype=float)
+        shown = np.isfinite(x) & np.isfinite(y) & (x > 0 if log_x else True)
+        if not shown.any():
+            continue
+        values += list(y[shown])
+        ax.plot(x[shown], y[shown], "--" if line.baseline else "-", marker="o", color=line.colour,
+                markerfacecolor="none" if line.baseline else line.colour, label=line.label)
+        bars = shown & np.isfinite(low) & np.isfinite(high)
+        if bars.any():
+            ax.errorbar(x[bars], y[bars], yerr=[np.maximum(y[bars] - low[bars], 0), np.maximum(high[bars] - y[bars], 0)],
+                        fmt="none", ecolor=line.colour, capsize=3, lw=1)
+    if log_x:
+        ax.set_xscale("log")
+        _log_axis(ax.xaxis)
+    if values and min(values) > 0 and max(values) / min(values) > 10:
+        ax.set_yscale("log")
+        _log_axis(ax.yaxis)
+    ax.set_xlabel(x_label, fontsize=8)
+    ax.set_ylabel(metric, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.tight_layout()
+    return png(fig)
+
+
 STUDY_PANEL_COLUMNS = 5  # panels a row of the headline study figure: about 260 px each on a 1400 px page
 
 

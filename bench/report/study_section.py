@@ -10,10 +10,11 @@ import numpy as np
 import pandas as pd
 
 from bench.core.columns import Column
+from bench.core.params import BUDGET
 from bench.report import figures, leaderboard
 from bench.report import html as kit
 from bench.report.content import FIGURE_NAMES, SCOPE_ORDER, best_index
-from bench.report.jobs import JobView, finite, value_order, view_count
+from bench.report.jobs import JobView, finite, json_dict, value_order, view_count
 from bench.scoring.intervals import median_interval, probability_of_improvement, tied
 
 
@@ -40,6 +41,7 @@ class StudySection:
             parts.append(f"<h3>{kit.escape(dataset)}</h3>")
             if column is not None:
                 parts.append(self._verdict(jobs, study, column, instant))
+                parts.append(self._opening_figures(jobs, column, instant))
                 parts.append(self._study_tables(jobs, study, column, instant))
             times = [(j.label, float(v), j.colour) for j in jobs
                      if j.ok and finite(v := j.value(FIGURE_NAMES.wall_time))]
@@ -91,6 +93,53 @@ class StudySection:
         if not parts:
             parts.append(kit.note("No successful study point: the study table is empty."))
         return "".join(parts)
+
+    def _opening_figures(self, jobs: list[JobView], column: Column, instant: int) -> str:
+        """The verdict's two figures, where the study has what they need: the metric against each method's
+        measured wall time over the swept budgets, and against the photon budget of the images (the datasets'
+        ``photons_peak``) at the operating point's budget; medians with 95 % intervals as error bars."""
+        ok = [j for j in jobs if j.ok]
+        parts = []
+        budgeted = [j for j in ok if BUDGET in j.labels]
+        if len({j.labels[BUDGET] for j in budgeted}) >= 2:
+            lines = self._lines(budgeted, lambda j: j.labels[BUDGET], lambda js: float(np.median(
+                [float(j.value(FIGURE_NAMES.wall_time)) for j in js])), column, instant)
+            parts.append(f"<h4>{kit.escape(column.label)} against wall time</h4>" + kit.image(
+                figures.verdict_lines(lines, x_label="wall time per job (s; median over repetitions)",
+                                      metric=column.heading), f"{column.label} against wall time") +
+                "<p>One point per method and budget (<code>time_budget_s</code>): the job's wall time and the "
+                "median of its repetitions with the 95 % bootstrap interval; baselines (no budget) dashed.</p>")
+        # the budget of the points that do not sweep it: their methods' own time_budget_s
+        unswept = {json_dict(j.value("params")).get(BUDGET) for j in ok if BUDGET not in j.labels}
+        operating = [j for j in ok if BUDGET not in j.labels or j.labels[BUDGET] in unswept]
+        photons = [j for j in operating if finite(_photons(j))]
+        if len({_photons(j) for j in photons}) >= 2:
+            lines = self._lines(photons, _photons, lambda js: _photons(js[0]), column, instant)
+            budget = ", ".join(f"{b:g} s" for b in sorted(b for b in unswept if b is not None))
+            parts.append(f"<h4>{kit.escape(column.label)} against the photon budget</h4>" + kit.image(
+                figures.verdict_lines(lines, x_label="photons per pixel of dye fluorescence (photons_peak)",
+                                      metric=column.heading), f"{column.label} against the photon budget") +
+                f"<p>The operating point's budget{(' (' + budget + ')') if budget else ''}, one point per photon "
+                "budget of the images (a preset such as low_light counts by its photons): the median of the "
+                "repetitions with the 95 % bootstrap interval; baselines dashed.</p>")
+        return "".join(parts)
+
+    @staticmethod
+    def _lines(jobs: list[JobView], group: Callable[[JobView], Any], x: Callable[[list[JobView]], float],
+               column: Column, instant: int) -> list[figures.Line]:
+        """One :class:`figures.Line` per method: its jobs grouped by ``group``, at ``x`` of each group, ordered by
+        x; the median and 95 % interval of ``column`` at ``instant`` over a group."""
+        lines = []
+        for method in dict.fromkeys(j.method for j in jobs):
+            mine = [j for j in jobs if j.method == method]
+            groups: dict[Any, list[JobView]] = {}
+            for j in mine:
+                groups.setdefault(group(j), []).append(j)
+            points = sorted((x(js), median_interval([float(j.value(column.name, instant)) for j in js]))
+                            for js in groups.values())
+            lines.append(figures.Line(method, figures.method_colour(method), mine[0].baseline, [p[0] for p in points], [p[1].median for p in points],
+                                      [p[1].low for p in points], [p[1].high for p in points]))
+        return lines
 
     @staticmethod
     def _verdict(jobs: list[JobView], study: dict[str, Any], column: Column, instant: int) -> str:
@@ -202,3 +251,10 @@ class StudySection:
                 cells.append(kit.Cell(kit.escape(text), ("best",) if flat in best else ()))
             rows.append(("", cells))
         return kit.table([rows_key, *(str(c) for c in columns)], rows)
+
+
+def _photons(job: JobView) -> float:
+    """Photons per pixel of the job's images (its dataset's ``photons_peak``) where a camera draws them, else NaN."""
+    params = json_dict(job.value("dataset_params"))
+    value = params.get("photons_peak")
+    return float(value) if params.get("camera") and isinstance(value, (int, float)) else math.nan

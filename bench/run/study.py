@@ -56,13 +56,12 @@ from typing import Any, Iterable
 
 from bench.core.errors import BenchError
 from bench.core.geometry import FIMicGeometry, parse_views
+from bench.core.params import BUDGET  # the shared key: ``<method>.time_budget_s`` of every method declaring it
 
 TOP_LEVEL_KEYS = {"title", "methods", "datasets", "mode", "metric", "instant", "rows", "columns",
                   "fixed", "grid", "description", "repeat", "repeat_varied", "profiles"}
 MODES = ("grid", "one_at_a_time")
 PROBLEM = "problem"
-BUDGET = "time_budget_s"
-"""The shared key of a wall-clock budget, s: ``<method>.time_budget_s`` of every method that declares it."""
 BARE_KEYS = ("views", BUDGET)
 
 
