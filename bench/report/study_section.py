@@ -15,7 +15,7 @@ from bench.report import figures, leaderboard
 from bench.report import html as kit
 from bench.report.content import FIGURE_NAMES, SCOPE_ORDER, best_index
 from bench.report.jobs import JobView, finite, json_dict, value_order, view_count
-from bench.scoring.intervals import median_interval, probability_of_improvement, tied
+from bench.scoring.intervals import MIN_INTERVAL, median_interval, probability_of_improvement, tied
 
 
 class StudySection:
@@ -100,9 +100,9 @@ class StudySection:
         ``photons_peak``) at the operating point's budget; medians with 95 % intervals as error bars."""
         ok = [j for j in jobs if j.ok]
         parts = []
-        budgeted = [j for j in ok if BUDGET in j.labels]
+        budgeted = [j for j in ok if BUDGET in j.labels]  # a baseline has no budget: one point at its own time
         if len({j.labels[BUDGET] for j in budgeted}) >= 2:
-            lines = self._lines(budgeted, lambda j: j.labels[BUDGET], lambda js: float(np.median(
+            lines = self._lines(budgeted, lambda j: None if j.baseline else j.labels[BUDGET], lambda js: float(np.median(
                 [float(j.value(FIGURE_NAMES.wall_time)) for j in js])), column, instant)
             parts.append(f"<h4>{kit.escape(column.label)} against wall time</h4>" + kit.image(
                 figures.verdict_lines(lines, x_label="wall time per job (s; median over repetitions)",
@@ -166,8 +166,12 @@ class StudySection:
             (first, best), (second, runner) = ranked[:2]
             p = probability_of_improvement(methods[best], methods[runner], column.better)
             bounds = f" [{column.text(first.low)}, {column.text(first.high)}]" if first.known else ""
-            verdict = (f"{best} and {runner} tie (P = {p:.2f} that {best} is better)" if tied(first, second, p)
-                       else f"{best} beats {runner} (P = {p:.2f})")
+            if min(first.n, second.n) < MIN_INTERVAL:
+                verdict = f"{best} ahead of {runner} (fewer than {MIN_INTERVAL} repetitions: the rank is not tested)"
+            elif tied(first, second, p):
+                verdict = f"{best} and {runner} tie (P = {p:.2f} that {best} is better)"
+            else:
+                verdict = f"{best} beats {runner} (P = {p:.2f})"
             sentences.append(f"<li>{kit.escape(key)} = {kit.escape(row)}: {kit.escape(verdict)}, with "
                              f"{kit.escape(column.label)} {kit.escape(column.text(first.median))}{kit.escape(bounds)}"
                              f"{kit.escape(' ' + column.unit if column.unit else '')} (median of {first.n}) against "
