@@ -491,6 +491,14 @@ def _swept_axis(ax, x: np.ndarray, numeric: bool, labels: Sequence, positions: S
         ax.set_xticks(x, [str(v) for v in labels], rotation=30, ha="right", fontsize=7)
 
 
+def _interval_bars(ax, x: np.ndarray, y: np.ndarray, low: np.ndarray, high: np.ndarray, colour: str | None) -> None:
+    """Error bars from ``low`` to ``high`` around ``y`` at ``x``, where all three are finite."""
+    known = np.isfinite(low) & np.isfinite(high) & np.isfinite(y)
+    if known.any():
+        ax.errorbar(x[known], y[known], yerr=[np.maximum(y[known] - low[known], 0), np.maximum(high[known] - y[known], 0)],
+                    fmt="none", ecolor=colour, capsize=3, lw=1)
+
+
 def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, metric: str,
                 positions: Sequence[float] | None = None, x_label: str | None = None,
                 interval: tuple[pd.DataFrame, pd.DataFrame] | None = None) -> bytes:
@@ -509,10 +517,7 @@ def study_lines(table: pd.DataFrame, colours: Mapping[str, str], *, key: str, me
         ax.plot(x, y, "o-", color=colours.get(name), label=str(name))
         if interval is not None:
             low, high = (bound[name].to_numpy(dtype=float) for bound in interval)
-            known = np.isfinite(low) & np.isfinite(high) & np.isfinite(y)
-            if known.any():
-                ax.errorbar(np.asarray(x)[known], y[known], yerr=[y[known] - low[known], high[known] - y[known]],
-                            fmt="none", ecolor=colours.get(name), capsize=3, lw=1)
+            _interval_bars(ax, np.asarray(x, dtype=float), y, low, high, colours.get(name))
     _swept_axis(ax, x, numeric, list(table.index), positions)
     ax.set_xlabel(x_label or key, fontsize=8)
     ax.set_ylabel(metric, fontsize=8)
@@ -552,10 +557,7 @@ def verdict_lines(lines: Sequence[Line], *, x_label: str, metric: str, log_x: bo
         values += list(y[shown])
         ax.plot(x[shown], y[shown], "--" if line.baseline else "-", marker="o", color=line.colour,
                 markerfacecolor="none" if line.baseline else line.colour, label=line.label)
-        bars = shown & np.isfinite(low) & np.isfinite(high)
-        if bars.any():
-            ax.errorbar(x[bars], y[bars], yerr=[np.maximum(y[bars] - low[bars], 0), np.maximum(high[bars] - y[bars], 0)],
-                        fmt="none", ecolor=line.colour, capsize=3, lw=1)
+        _interval_bars(ax, x[shown], y[shown], low[shown], high[shown], line.colour)
     if log_x:
         ax.set_xscale("log")
         _log_axis(ax.xaxis)

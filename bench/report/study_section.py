@@ -102,8 +102,11 @@ class StudySection:
         parts = []
         budgeted = [j for j in ok if BUDGET in j.labels]  # a baseline has no budget: one point at its own time
         if len({j.labels[BUDGET] for j in budgeted}) >= 2:
-            lines = self._lines(budgeted, lambda j: None if j.baseline else j.labels[BUDGET], lambda js: float(np.median(
-                [float(j.value(FIGURE_NAMES.wall_time)) for j in js])), column, instant)
+            def wall_time(group: list[JobView]) -> float:
+                return float(np.median([float(j.value(FIGURE_NAMES.wall_time)) for j in group]))
+
+            lines = self._lines(budgeted, lambda j: None if j.baseline else j.labels[BUDGET], wall_time, column,
+                                instant)
             parts.append(f"<h4>{kit.escape(column.label)} against wall time</h4>" + kit.image(
                 figures.verdict_lines(lines, x_label="wall time per job (s; median over repetitions)",
                                       metric=column.heading), f"{column.label} against wall time") +
@@ -137,8 +140,10 @@ class StudySection:
                 groups.setdefault(group(j), []).append(j)
             points = sorted((x(js), median_interval([float(j.value(column.name, instant)) for j in js]))
                             for js in groups.values())
-            lines.append(figures.Line(method, figures.method_colour(method), mine[0].baseline, [p[0] for p in points], [p[1].median for p in points],
-                                      [p[1].low for p in points], [p[1].high for p in points]))
+            xs, intervals = [p[0] for p in points], [p[1] for p in points]
+            lines.append(figures.Line(method, figures.method_colour(method), mine[0].baseline, xs,
+                                      [i.median for i in intervals], [i.low for i in intervals],
+                                      [i.high for i in intervals]))
         return lines
 
     @staticmethod

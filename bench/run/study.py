@@ -111,7 +111,8 @@ class Study:
     repeat_varied: int | None = None
     """Repetitions of a point that moves a key off its ``[fixed]`` value (None: ``repeat``)."""
     profiles: dict[str, dict[str, Any]] = field(default_factory=dict)
-    """Per profile: ``repeat``, and ``fixed`` and ``grid`` tables of values that replace those of the same keys."""
+    """Per profile: ``repeat``, ``repeat_varied``, and ``fixed`` and ``grid`` tables of values that replace those
+    of the same keys (an empty grid list: not swept there)."""
 
     def for_profile(self, profile: str) -> "Study":
         """The study as it runs at ``profile``: its ``[profiles.<profile>]`` values in place."""
@@ -209,10 +210,10 @@ def _names(data: dict[str, Any], key: str, path: Path) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _repeat(table: dict[str, Any], where: str, key: str = "repeat") -> int | None:
-    """``table``'s ``key`` (``repeat``, default 1; ``repeat_varied``, default None), a whole number ≥ 1;
+def _repeat(table: dict[str, Any], where: str, key: str = "repeat", default: int | None = 1) -> int | None:
+    """``table``'s ``key`` (``repeat`` or ``repeat_varied``; ``default`` when absent), a whole number ≥ 1;
     StudyError naming ``where`` otherwise."""
-    repeat = table.get(key, 1 if key == "repeat" else None)
+    repeat = table.get(key, default)
     if repeat is None:
         return None
     if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
@@ -256,7 +257,7 @@ def load_study(path: str | Path) -> Study:
             raise StudyError(f"study file {path}: {option} = {key!r} is not a key of [grid]; choose one of "
                              f"{', '.join(repr(k) for k in grid)}")
     repeat = _repeat(data, f"study file {path}:")
-    repeat_varied = _repeat(data, f"study file {path}:", "repeat_varied")
+    repeat_varied = _repeat(data, f"study file {path}:", "repeat_varied", None)
     profiles = data.get("profiles", {})
     if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
         raise StudyError(f"study file {path}: [profiles] holds one table per profile, e.g. [profiles.quick]")
@@ -267,7 +268,7 @@ def load_study(path: str | Path) -> Study:
             raise StudyError(f"{where} has {unknown}; it may hold repeat, repeat_varied, "
                              f"[profiles.{profile}.fixed] and [profiles.{profile}.grid]")
         _repeat(changes, where)
-        _repeat(changes, where, "repeat_varied")
+        _repeat(changes, where, "repeat_varied", None)
         for table, known in (("fixed", fixed), ("grid", grid)):
             for key, value in changes.get(table, {}).items():
                 if key not in known:
