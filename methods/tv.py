@@ -20,7 +20,8 @@ gave higher truth errors on the test problem and ran to the cap more often.
 λ is ``weight`` × the data's own scale s = mean |A_Wᵀ·R·W·b| over the seen
 voxels (the gradient of the fit at x = 0, so the weights are
 dimensionless); the weight is picked from ``weights`` by the held-out
-error, the iteration count too (:mod:`bench.recon.holdout`). Per iteration
+error (the weakest whose error lies within ``weight_tolerance`` of the
+lowest), the iteration count too (:mod:`bench.recon.holdout`). Per iteration
 one forward and one back-projection; the held-out prediction follows from
 the solver's projection of its extrapolated iterate x̄ = x + θ(x − x_old):
 A·x_k = (A·x̄_k + θ·A·x_{k−1})/(1 + θ).
@@ -63,6 +64,9 @@ class TVParams(HeldOutParams):
     """TV weights to choose from by held-out error, dimensionless (× the data's scale s), comma-separated."""
     eval_every: int = 5
     """Hand the volumes to the engine for scoring every this many iterations."""
+    weight_tolerance: float = 0.05
+    """Relative held-out error within which a weaker weight counts as good as the best and is preferred
+    (docs/decisions.md, "Tolerances of CGLS and TV")."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -118,7 +122,7 @@ class TV(HeldOutMethod):
     profiles = {"quick": {"iterations": 60}, "paper": {}}
 
     def candidates(self) -> list[float | None]:
-        return [float(w) for w in str(self.params.weights).split(",")]
+        return sorted(float(w) for w in str(self.params.weights).split(","))  # weakest first
 
     def solver(self, projector, images, weights, candidate):
         return _TV(projector, images, weights, candidate)

@@ -251,9 +251,10 @@ def test_the_returned_iterate_is_the_argmin_of_the_held_out_error(noisy, runs, n
                               mask[views])
         own = rows[(rows.instant == instant) & (rows.iteration == returned)]
         assert exact == pytest.approx(own.heldout_error.item(), rel=1e-3)
-    if name == "tv":
+    if name == "tv":  # the weakest weight whose best held-out error lies within the tolerance of the lowest
         mean_best = history.groupby(["weight", "iteration"]).heldout_error.mean().groupby("weight").min()
-        assert len(info["weights_tried"]) == 4 and chosen == mean_best.idxmin()
+        within = mean_best[mean_best <= mean_best.min() * (1 + method.params.weight_tolerance)]
+        assert len(info["weights_tried"]) == 4 and chosen == within.index.min()
     # The monitor's iterations increase; the last iterate handed over is the returned volume.
     iterations = [i for i, _ in recorder.iterates]
     assert iterations == sorted(set(iterations)) and iterations[-1] == recon.iterations
@@ -344,6 +345,8 @@ def test_osem_with_one_subset_is_ml_em(noisy):
         ("tv", {"weights": "0.1,-1"}),
         ("tv", {"weights": ""}),
         ("tv", {"holdout_fraction": 0.5}),
+        ("tv", {"weight_tolerance": -0.1}),
+        ("tv", {"weight_tolerance": 1.0}),
         ("cgls", {"holdout_fraction": -0.1}),
         ("cgls", {"patience": 0}),
         ("cgls", {"iterations": 0}),
@@ -438,3 +441,15 @@ def test_a_tolerance_prefers_the_latest_iterate_as_good_as_the_best():
     assert stopping.should_stop  # two iterations beyond it
     with pytest.raises(ParameterError):
         EarlyStopping(tolerance=-0.1)
+
+
+def test_tv_prefers_the_weakest_weight_within_its_tolerance_of_the_lowest_held_out_error(noisy):
+    problem, _ = noisy
+    chosen = {}
+    for tolerance in (0.0, 0.05):
+        method = _method("tv", weights="1,0.3,0.1,0.03", weight_tolerance=tolerance)  # any order: weakest first
+        info = method.reconstruct(problem).info
+        assert info["weights_tried"] == [0.03, 0.1, 0.3, 1.0]
+        chosen[tolerance] = info["weight"]
+    # Best held-out errors here (test problem, 30 photons): 0.3709, 0.3693, 0.3666, 0.3725 for 0.03 … 1.
+    assert chosen == {0.0: 0.3, 0.05: 0.03}

@@ -18,8 +18,9 @@ whose own work projects only some views exactly, OSEM's, names them in
 ``scored_views`` and returns those views, and the scores cover them), and may
 list weights to try in :meth:`HeldOutMethod.candidates`; each candidate is
 run in turn (iterations counted across candidates, so the history and
-``time_budget_s`` cover the whole search), and the candidate whose best
-iterate has the lowest mean held-out error wins. ``info["best_iteration"]``
+``time_budget_s`` cover the whole search), and the first candidate whose best
+iterate's mean held-out error lies within ``weight_tolerance`` of the lowest
+wins (candidates are listed weakest regularisation first). ``info["best_iteration"]``
 counts from that candidate's start.
 
 History columns: ``instant``, ``iteration`` (over all candidates; 0 = the
@@ -39,6 +40,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import pandas as pd
 
+from bench.core.errors import ParameterError
 from bench.core.plugins import MonitorCallback
 from bench.core.problem import Problem, Reconstruction
 from bench.recon.classical import ClassicalMethod, ClassicalParams, resample
@@ -50,6 +52,15 @@ from bench.recon.projector import ShiftAddProjector
 class HeldOutParams(ClassicalParams):
     """The classical settings, held-out rule (and its 1 % tolerance) included; ``iterations`` is the most a
     candidate may run."""
+
+    weight_tolerance: float = 0.0
+    """Relative held-out error within which a candidate weight listed earlier (weaker) counts as good as the
+    best and is preferred (0: the lowest error wins; methods without weights ignore it)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (math.isfinite(self.weight_tolerance) and 0 <= self.weight_tolerance < 1):
+            raise ParameterError(f"weight_tolerance must lie in [0, 1), not {self.weight_tolerance}")
 
 
 class Solver(Protocol):
@@ -79,13 +90,22 @@ class _Track:
         return {"residual": diff / self.norm if self.norm > 0 else diff, "heldout_error": error}
 
 
+def _weakest_within(results: list[tuple[float, list[np.ndarray], float | None, int]], tolerance: float
+                    ) -> tuple[float, list[np.ndarray], float | None, int]:
+    """The first candidate (the weakest regularisation) whose best held-out error lies within ``tolerance``
+    (relative) of the lowest: as along the iterations, the sharper of two reconstructions the held-out pixels
+    cannot tell apart."""
+    lowest = min(r[0] for r in results)
+    return next(r for r in results if r[0] <= lowest * (1 + tolerance))
+
+
 class HeldOutMethod(ClassicalMethod):
     """A classical method run by a library solver and stopped by held-out pixels (module docstring)."""
 
     Params = HeldOutParams
 
     def candidates(self) -> list[float | None]:
-        """Weights to choose from by held-out error (None: the method has none)."""
+        """Weights to choose from by held-out error, weakest regularisation first (None: the method has none)."""
         return [None]
 
     def solver(self, projector: ShiftAddProjector, images: np.ndarray, weights: np.ndarray | None,
@@ -145,7 +165,7 @@ class HeldOutMethod(ClassicalMethod):
             iteration += 1
             if out_of_time:
                 break
-        error, volumes, chosen, best_iteration = min(results, key=lambda r: r[0])
+        error, volumes, chosen, best_iteration = _weakest_within(results, p.weight_tolerance)
         output = on_eval_grid(volumes)
         if monitor is not None:
             monitor(iteration - 1, output)
