@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 METHODS = '''
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -54,7 +55,9 @@ CALLS = []  # (method, dataset) of every reconstruct call
 
 def _result(volumes, iterations=1, device="cpu"):
     history = pd.DataFrame({"iteration": [1, 2], "wall_s": [0.0, 0.1], "instant": [0, 0], "loss": [1.0, 0.5]})
-    return Reconstruction(volumes=volumes.astype(np.float32), history=history, iterations=iterations, device=device)
+    info = {"best_iteration": np.int64(2), "errors": np.array([0.5, 0.25]), "weight": None, "path": Path("x")}
+    return Reconstruction(volumes=volumes.astype(np.float32), history=history, iterations=iterations, device=device,
+                          info=info)
 
 
 @dataclass(frozen=True)
@@ -346,6 +349,9 @@ def test_artifacts_are_small_and_complete(plugins, tmp_path):
     assert history[["iteration", "instant"]].values.tolist() == [[1, 0], [2, 0], [2, 1]]
     assert history["loss"].tolist()[:2] == [1.0, 0.5] and history["ssim"].notna().tolist() == [False, True, True]
     assert json.loads((folder / "columns.json").read_text())[0]["name"] == "wall_s"
+    # The method's info, numpy values as numbers and lists, the rest as text.
+    assert ResultStore(outcome.run_dir).read_info(key) == {"best_iteration": 2, "errors": [0.5, 0.25],
+                                                           "weight": None, "path": "x"}
     profiles = pd.read_parquet(folder / "profiles.parquet")
     assert set(profiles["z_um"]) == {-700.0, 0.0, 700.0} and set(profiles["instant"]) == {0, 1}
     assert (outcome.run_dir / "parts" / f"{key}.parquet").exists()

@@ -186,6 +186,7 @@ def store_job(cache: ResultStore, plan: "Plan", job: "Job", problem: Problem, tr
         job.key,
         volumes=result.recon.volumes if result.recon is not None else None,
         displacement_um=result.recon.displacement_um if result.recon is not None else None,
+        info=result.recon.info if result.recon is not None else None,
         truth=truth.volumes,
         grid=problem.eval_grid,
         times_s=problem.times_s,

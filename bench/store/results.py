@@ -6,7 +6,8 @@ Layout::
     parts/<job-key>.parquet     the rows of one finished (method, dataset) job
     artifacts/<job-key>/        volumes.npz (≤ 64³ float16 recon and truth), displacement.npz (a joint
                                 method's displacement field, ≤ 64³ float16 µm), columns.json
-                                (declared columns), history.parquet (scored iterates),
+                                (declared columns), info.json (the method's own diagnostics:
+                                chosen iteration, weight, …), history.parquet (scored iterates),
                                 profiles.parquet, velocity.parquet, error.txt
     results.parquet             every part concatenated: one row per
                                 (method, params, dataset, instant)
@@ -52,6 +53,7 @@ RESULTS_FILE = "results.parquet"
 COLUMNS_FILE = "columns.json"
 VOLUMES_FILE = "volumes.npz"
 DISPLACEMENT_FILE = "displacement.npz"
+INFO_FILE = "info.json"
 ERROR_FILE = "error.txt"
 JOBS_FOLDER = "jobs"  # the job cache under a results root
 ARTIFACT_SIZE = 64  # voxels: artifact volumes are at most 64³
@@ -69,6 +71,13 @@ def downsample(volume: np.ndarray, size: int = ARTIFACT_SIZE) -> np.ndarray:
         return np.asarray(volume, dtype=np.float32)
     small = resize(volume.astype(np.float32), shape, order=1, anti_aliasing=True, preserve_range=True)
     return small.astype(np.float32)
+
+
+def _json_value(value: Any) -> Any:
+    """A value ``json.dumps`` cannot write, as one it can: numpy arrays and scalars as lists and numbers."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    return str(value)
 
 
 def _half_precision(volumes: np.ndarray) -> tuple[np.ndarray, float]:
@@ -190,6 +199,7 @@ class ResultStore:
         columns: Sequence[Mapping[str, Any]] = (),
         error: str | None = None,
         displacement_um: np.ndarray | None = None,
+        info: Mapping[str, Any] | None = None,
     ) -> Path:
         """Write a job's small artifacts; call before :meth:`write_job`.
 
@@ -203,6 +213,8 @@ class ResultStore:
         joint method's ``displacement_um`` (pairs, nz, ny, nx, 3) µm goes to
         ``displacement.npz``: ``displacement_um`` float16 on its own grid (at
         most 64³, :func:`_small_displacement`), ``bounds_um`` and ``times_s``.
+        The method's ``info`` goes to ``info.json`` (numpy values as lists and
+        numbers, anything else JSON cannot hold as its ``str``).
         """
         self._create()
         folder = self.artifact_dir(job_key)
@@ -226,6 +238,9 @@ class ResultStore:
         if columns:
             text = json.dumps(list(columns), indent=1, ensure_ascii=False)
             atomic_write(folder / COLUMNS_FILE, lambda p: p.write_text(text, encoding="utf-8"))
+        if info:
+            text = json.dumps(dict(info), indent=1, ensure_ascii=False, default=_json_value)
+            atomic_write(folder / INFO_FILE, lambda p: p.write_text(text, encoding="utf-8"))
         if error:
             atomic_write(folder / ERROR_FILE, lambda p: p.write_text(error))
         return folder
@@ -286,6 +301,11 @@ class ResultStore:
         table = self.read_parts()
         atomic_write(path, lambda p: table.to_parquet(p, index=False))
         return path
+
+    def read_info(self, job_key: str) -> dict[str, Any]:
+        """The method's own diagnostics of a stored job (``info.json``; {} when it wrote none)."""
+        path = self.artifact_dir(job_key) / INFO_FILE
+        return json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
 
     def read_columns(self) -> tuple[Column, ...]:
         """The declared columns of every stored job (``artifacts/*/columns.json``), each name once."""
