@@ -14,6 +14,12 @@ error, % of the largest true |u| there: the rms of u (streamwise), of v,
 the mean of u (bias); once for the motion the method started from
 (``info["starting_motion_um"]``, uniform per z-node) and once for the
 returned one; plus the wall time and the 1-minute load average.
+
+``--start truth`` (a diagnostic with the truth, never a method's input)
+replaces the method's starting motion by the true backward displacement at
+the control nodes, so the joint stage starts at the answer: whether it stays
+there (the limit is the start) or leaves it (the limit is the model or the
+loss) separates the two.
 """
 
 from __future__ import annotations
@@ -52,6 +58,17 @@ def sample(displacement: np.ndarray, grid: EvalGrid, points_um: np.ndarray) -> n
     return RegularGridInterpolator(axes, displacement)(clipped)
 
 
+def true_start(truth, shape: tuple[int, int, int], bounds_um) -> np.ndarray:
+    """(1, 3, gz, gy, gx) µm: the true backward displacement of pair 0 → 1 at the motion grid's nodes, d(x) =
+    x − X₀(x) with X₀ where the material at x at t₁ was at t₀ (the nodes span the box, first and last on its
+    faces)."""
+    axes = [np.linspace(lo, hi, n) for (lo, hi), n in zip(bounds_um, shape[::-1])]  # x, y, z
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    nodes = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    backward = nodes - truth.flow_map(nodes, 1, 0)
+    return backward.T.reshape(1, 3, *shape)
+
+
 def errors(measured: np.ndarray, true: np.ndarray) -> str:
     u_max = float(np.abs(true[:, 0]).max())
     diff = measured - true
@@ -65,6 +82,8 @@ def main() -> None:
     parser.add_argument("--dataset", default="poiseuille")
     parser.add_argument("--data", default="data", help="dataset folder (default data/)")
     parser.add_argument("--set", action="append", default=[], help="flowfield parameter override key=value")
+    parser.add_argument("--start", choices=("method", "truth"), default="method",
+                        help="starting motion: the method's own (default) or the truth's (a diagnostic)")
     args = parser.parse_args()
     threads.apply()
     registry = default_registry()
@@ -73,6 +92,9 @@ def main() -> None:
     problem, truth = load_case(path, binning=PROBLEM_PROFILES["quick"]["binning"])
     cls = registry.get("methods", "flowfield")
     method = cls(cls.make_params("quick", parse_assignments(args.set)))
+    if args.start == "truth":
+        start = true_start(truth, tuple(method.params.motion_shape), problem.eval_grid.bounds_um)
+        method.starting_motion = lambda volumes, grid: (start, np.zeros((1, start.shape[2]), dtype=bool))
     load = os.getloadavg()[0]
     tic = time.perf_counter()
     recon = method.reconstruct(problem, progress=lambda *_: None)

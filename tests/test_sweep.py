@@ -299,3 +299,29 @@ def test_the_study_table_orders_swept_numbers_numerically(tmp_path):
     result = sweep.study_table(load_study(path), table)
     assert list(result.index) == [10.0, 100.0, 1000.0]
     assert list(result[("velocity_rms_pct", "rld")]) == [30.0, 9.0, 1.0]
+
+
+def test_a_one_at_a_time_table_names_each_point_by_the_key_it_moves(tmp_path):
+    path = tmp_path / "verdict.toml"
+    path.write_text(textwrap.dedent('''
+        methods = ["rld"]
+        datasets = ["poiseuille"]
+        metric = "velocity_rms_pct"
+        mode = "one_at_a_time"
+        rows = "time_budget_s"
+        [fixed]
+        time_budget_s = 10.0
+        [grid]
+        time_budget_s = [10.0, 30.0]
+        "poiseuille.preset" = ["low_light"]
+    '''))
+    # A baseline's job (no budget) is stored once, with the labels of one budget's point.
+    labels = [{"poiseuille.preset": "low_light"}, {"time_budget_s": 30.0}, {"time_budget_s": 10.0},
+              {"time_budget_s": 30.0}, {"poiseuille.preset": "low_light"}]
+    table = pd.DataFrame({"status": "ok", "instant": 0, "method": ["rld"] * 3 + ["zsmear"] * 2,
+                          "baseline": [False] * 3 + [True] * 2, "velocity_rms_pct": [5.0, 2.5, 2.0, 30.0, 31.0],
+                          "wall_s": 1.0, "study_labels": [json.dumps(item) for item in labels]})
+    result = sweep.study_table(load_study(path), table)
+    assert list(result.index) == ["time_budget_s = 10.0", "time_budget_s = 30.0", "poiseuille.preset = low_light"]
+    assert list(result[("velocity_rms_pct", "rld")]) == [2.0, 2.5, 5.0]
+    assert list(result[("velocity_rms_pct", "zsmear")]) == [30.0, 30.0, 31.0]

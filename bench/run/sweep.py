@@ -85,12 +85,24 @@ def sweep_id(study: Study, profile: str, planned: list[PlannedPoint]) -> str:
 
 
 def study_table(study: Study, table: pd.DataFrame) -> pd.DataFrame:
-    """The study's metric at its instant: rows × columns of the swept labels, one column per method (the median
-    over a point's repetitions)."""
+    """The study's metric at its instant: rows × columns of the swept labels (one row per point, named by the
+    key it moves, in ``one_at_a_time`` mode), one column per method (the median over a point's repetitions)."""
     if not len(table) or study.metric not in table:
         return pd.DataFrame()
     ok = table[(table["status"] == "ok") & (table["instant"] == study.instant)].copy()
     labels = ok["study_labels"].map(json.loads)
+    if study.mode == "one_at_a_time":  # one key moves per point: name the point by it, in file order
+        combos = study.combinations()
+        order = {_point_label(combo): i for i, combo in enumerate(combos)}
+        ok["point"] = labels.map(_point_label)
+        if "baseline" in ok:  # a baseline has no budget: its one job stands at every budget's point
+            budgets = [_point_label(c) for c in combos if list(c) == [BUDGET]]
+            at_budget = ok["baseline"].astype(bool) & ok["point"].isin(budgets)
+            spread = [ok[at_budget].assign(point=label) for label in budgets]
+            ok = pd.concat([ok[~at_budget], *spread], ignore_index=True)
+        table = ok.pivot_table(index="point", columns="method", values=[study.metric, "wall_s"], aggfunc="median",
+                               sort=False)
+        return table.sort_index(key=lambda values: values.map(lambda v: order.get(v, len(order))))
     for key in {k for item in labels for k in item}:
         ok[key] = labels.map(lambda item, k=key: item.get(k, "(fixed)"))
     index = [k for k in (study.rows, study.columns) if k and k in ok]
@@ -101,6 +113,11 @@ def study_table(study: Study, table: pd.DataFrame) -> pd.DataFrame:
         return ok[["method", study.metric]]
     table = ok.pivot_table(index=index, columns="method", values=[study.metric, "wall_s"], aggfunc="median", sort=False)
     return table.sort_index(key=lambda values: values.map(_swept_order))
+
+
+def _point_label(labels: dict[str, Any]) -> str:
+    """``time_budget_s = 30.0``: the swept key and value of a one-at-a-time point."""
+    return ", ".join(f"{key} = {value}" for key, value in labels.items())
 
 
 def _swept_order(value: Any) -> tuple[int, float, str]:
