@@ -19,7 +19,10 @@ returned one; plus the wall time and the 1-minute load average.
 replaces the method's starting motion by the true backward displacement at
 the control nodes, so the joint stage starts at the answer: whether it stays
 there (the limit is the start) or leaves it (the limit is the model or the
-loss) separates the two.
+loss) separates the two. ``--hold-motion`` keeps the starting motion fixed
+in the joint stage (only E₀ and the signal ratio train), so the held-out
+projection NRMSE of the joint stage, printed at its first and its best
+evaluation, compares a motion held at the start with one left free.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from bench.core import threads
 from bench.core.params import parse_assignments
 from bench.core.problem import EvalGrid
 from bench.core.registry import default_registry
+from bench.neural.motion import MotionGrid
 from bench.run.plan import PROBLEM_PROFILES
 from bench.simulation.presets import with_preset
 from bench.store.datasets import ensure_dataset
@@ -84,6 +88,7 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], help="flowfield parameter override key=value")
     parser.add_argument("--start", choices=("method", "truth"), default="method",
                         help="starting motion: the method's own (default) or the truth's (a diagnostic)")
+    parser.add_argument("--hold-motion", action="store_true", help="keep the starting motion fixed (a diagnostic)")
     args = parser.parse_args()
     threads.apply()
     registry = default_registry()
@@ -95,6 +100,14 @@ def main() -> None:
     if args.start == "truth":
         start = true_start(truth, tuple(method.params.motion_shape), problem.eval_grid.bounds_um)
         method.starting_motion = lambda volumes, grid: (start, np.zeros((1, start.shape[2]), dtype=bool))
+    if args.hold_motion:
+        set_um = MotionGrid.set_um
+
+        def set_and_hold(grid: MotionGrid, values_um: np.ndarray) -> None:
+            set_um(grid, values_um)
+            grid.control.requires_grad_(False)  # Adam skips a parameter without a gradient
+
+        MotionGrid.set_um = set_and_hold
     load = os.getloadavg()[0]
     tic = time.perf_counter()
     recon = method.reconstruct(problem, progress=lambda *_: None)
@@ -108,6 +121,11 @@ def main() -> None:
     print(f"{args.dataset}, {len(points)} centre-line points, sets {args.set}")
     print(f"  start:    {errors(started, true[:, :2])}")
     print(f"  returned: {errors(sample(recon.displacement_um[0], grid, points)[:, :2], true[:, :2])}")
+    joint = recon.history[(recon.history["stage"] == "joint") & recon.history["proj_nrmse"].notna()]
+    heldout = joint.groupby("iteration")["proj_nrmse"].mean()
+    print(f"  joint stage's held-out projection NRMSE: {heldout.iloc[0]:.5f} at its first evaluation (iteration "
+          f"{heldout.index[0]}), "
+          f"{heldout.min():.5f} at its best (iteration {heldout.idxmin()})")
     print(f"  signal ratio {recon.info['signal_ratios'][1:]}, inversion residual "
           f"{recon.info['inversion_residual_um']:.2e} µm, iterations {recon.iterations} (best per instant "
           f"{[s['best_iteration'] for s in recon.info['scalar_stage']]}, joint {recon.info['best_iteration']})")
