@@ -76,7 +76,9 @@ class Exact(Method):
     description = "3 × the ground truth in the end (test double)"
 
     def reconstruct(self, problem, *, progress=None, monitor=None):
-        return _reconstruct(problem, monitor, 0.0, "residual")
+        recon = _reconstruct(problem, monitor, 0.0, "residual")
+        recon.info.update(best_iteration=2, stopped="held-out pixels", n_parameters=7)
+        return recon
 
 
 class Blur(Method):
@@ -297,6 +299,18 @@ def test_the_time_quality_figure_stands_beside_the_leaderboard(report_page, decl
     assert declared["mask_nrmse"].label in alt
     picture = decoded_png(images(figure)[0])
     assert picture.shape[1] > 2 * picture.shape[0] and picture[..., :3].std() > 0.05  # two panels, drawn
+
+
+def test_the_cost_section_says_what_each_method_chose_without_the_truth(report_page):
+    _, text = report_page
+    body = section(text, "cost")
+    choices = body.split("What each method chose", 1)[0].rsplit("<table>", 1)[1]  # the table before its caption
+    headings = re.findall(r"<th>(.*?)</th>", choices)
+    row = next(r for r in re.findall(r"<tr[^>]*>.*?</tr>", choices) if "</span>exact</span>" in r)
+    cells = dict(zip(headings, re.findall(r"<td[^>]*>(.*?)</td>", row)))
+    assert cells["returned iteration"] == "2" and cells["stopped by"] == "held-out pixels"
+    assert "n_parameters" not in body  # only the choices
+    assert "</span>floor</span>" not in choices  # a job whose method said nothing has no row
 
 
 def test_a_plugin_metric_column_appears_by_its_declaration(report_page):

@@ -30,7 +30,7 @@ from bench.core.problem import Beamlet, EvalGrid, Problem
 from bench.core.truth import Truth
 from bench.core import resources
 from bench.core.resources import ResourceMeter
-from bench.store.reader import list_runs
+from bench.store.reader import StoredJob, list_runs
 from bench.store import datasets as dataset_store
 from bench.store import loading
 from bench.store.reader import read_results
@@ -350,8 +350,7 @@ def test_artifacts_are_small_and_complete(plugins, tmp_path):
     assert history["loss"].tolist()[:2] == [1.0, 0.5] and history["ssim"].notna().tolist() == [False, True, True]
     assert json.loads((folder / "columns.json").read_text())[0]["name"] == "wall_s"
     # The method's info, numpy values as numbers and lists, the rest as text.
-    assert ResultStore(outcome.run_dir).read_info(key) == {"best_iteration": 2, "errors": [0.5, 0.25],
-                                                           "weight": None, "path": "x"}
+    assert StoredJob(key, folder).info == {"best_iteration": 2, "errors": [0.5, 0.25], "weight": None, "path": "x"}
     profiles = pd.read_parquet(folder / "profiles.parquet")
     assert set(profiles["z_um"]) == {-700.0, 0.0, 700.0} and set(profiles["instant"]) == {0, 1}
     assert (outcome.run_dir / "parts" / f"{key}.parquet").exists()

@@ -79,6 +79,9 @@ MAX_FIGURE_JOBS = 8  # volume, profile, convergence and velocity figures: at mos
 META_COLUMNS = ("profile", "views", "binning", "normalisation", "device", "threads", "threading_layer", "machine",
                 "git_commit")
 TRUTH_PREFIX = "truth_"  # a declared column truth_<name> is <name> computed on the ground truth: a table row
+CHOICES = (("best_iteration", "returned iteration"), ("weight", "weight"), ("stopped", "stopped by"),
+           ("stopped_by_time_budget", "time budget spent"))
+"""The entries of a method's info (``info.json``) that say what it chose from the images alone, with headings."""
 
 
 
@@ -426,7 +429,20 @@ class Report(AgreementSection, StudySection):
         if not columns:
             return kit.section("cost", anchor, title, kit.note("No per-job columns (time, memory) were declared."))
         caption = "<p>Per job, all instants together; the best value of a real method in bold.</p>"
-        return kit.section("cost", anchor, title, self._column_table(jobs, columns) + caption)
+        return kit.section("cost", anchor, title, self._column_table(jobs, columns) + caption + self._choices(jobs))
+
+    @staticmethod
+    def _choices(jobs: list[JobView]) -> str:
+        """What each method chose from the images alone (its info's :data:`CHOICES`); "" when none said."""
+        keys = [(key, heading) for key, heading in CHOICES if any(key in j.stored.info for j in jobs)]
+        if not keys:
+            return ""
+        rows = [("baseline" if j.baseline else "", [kit.Cell(_swatch(j), ("text",)), *(
+            kit.Cell(kit.escape("" if (v := j.stored.info.get(key)) is None else str(v))) for key, _ in keys)])
+            for j in jobs if j.ok and any(key in j.stored.info for key, _ in keys)]
+        caption = ("<p>What each method chose without the truth, as it reports it (artifacts/&lt;job&gt;/info.json); "
+                   "the iteration the truth would choose is the oracle column.</p>")
+        return kit.table(["job", *(heading for _, heading in keys)], rows) + caption
 
     def _instant(self, dataset: str, instant: int, t_s: float) -> str:
         title = f"{dataset}, instant t{instant} = {kit.time_label(t_s)}"

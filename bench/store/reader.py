@@ -20,8 +20,8 @@ import pandas as pd
 from bench.core.columns import Column
 from bench.core.errors import BenchError
 from bench.core.problem import EvalGrid
-from bench.store.results import (DISPLACEMENT_FILE, ERROR_FILE, MANIFEST, RESULTS_FILE, VOLUMES_FILE, ResultStore,
-                                 has_jobs)
+from bench.store.results import (DISPLACEMENT_FILE, ERROR_FILE, INFO_FILE, MANIFEST, RESULTS_FILE, VOLUMES_FILE,
+                                 ResultStore, has_jobs)
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,16 @@ class StoredJob:
             return pd.read_parquet(path)
         except (OSError, ValueError):  # pyarrow's ArrowInvalid is a ValueError
             return None
+
+    @cached_property
+    def info(self) -> dict[str, Any]:
+        """The method's own diagnostics (``info.json``: chosen iteration, weight, …); {} when it wrote none or
+        the file is damaged."""
+        path = self.folder / INFO_FILE
+        try:
+            return json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+        except (OSError, ValueError):
+            return {}
 
     @property
     def trace(self) -> str:

@@ -302,11 +302,6 @@ class ResultStore:
         atomic_write(path, lambda p: table.to_parquet(p, index=False))
         return path
 
-    def read_info(self, job_key: str) -> dict[str, Any]:
-        """The method's own diagnostics of a stored job (``info.json``; {} when it wrote none)."""
-        path = self.artifact_dir(job_key) / INFO_FILE
-        return json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
-
     def read_columns(self) -> tuple[Column, ...]:
         """The declared columns of every stored job (``artifacts/*/columns.json``), each name once."""
         files = sorted(self.artifacts_root.glob(f"*/{COLUMNS_FILE}")) if self.artifacts_root.exists() else []
