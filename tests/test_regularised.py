@@ -16,7 +16,8 @@ from bench.core.errors import ParameterError
 from bench.core.geometry import FIMicGeometry
 from bench.core.problem import EvalGrid, Problem
 from bench.core.registry import default_registry
-from bench.recon.holdout import EarlyStopping, heldout_error, holdout_mask
+from bench.recon.holdout import (EarlyStopping, above_noise, heldout_error, heldout_noise_floor, holdout_mask,
+                                 noise_variance_model)
 from bench.recon.operator import FIMicOperator, sirt_scaled
 from bench.recon.projector import ShiftAddProjector
 
@@ -232,7 +233,9 @@ def test_the_returned_iterate_is_the_argmin_of_the_held_out_error(noisy, runs, n
     problem, _ = noisy
     method, recon, recorder = runs[name]
     history, info = recon.history, recon.info
-    assert list(history.columns) == ["instant", "iteration", "wall_s", "residual", "heldout_error", "weight"]
+    assert list(history.columns) == ["instant", "iteration", "wall_s", "residual", "heldout_error", "weight",
+                                     "heldout_above_noise"]
+    assert history.heldout_above_noise.isna().all() and info["heldout_noise_floor"] is None  # off by default
     chosen = info["weight"]
     rows = history[history.weight.isna()] if chosen is None else history[history.weight == chosen]
     mean = rows.groupby("iteration").heldout_error.mean()  # one iteration for all instants
@@ -453,3 +456,62 @@ def test_tv_prefers_the_weakest_weight_within_its_tolerance_of_the_lowest_held_o
         chosen[tolerance] = info["weight"]
     # Best held-out errors here (test problem, 30 photons): 0.3709, 0.3693, 0.3666, 0.3725 for 0.03 … 1.
     assert chosen == {0.0: 0.3, 0.05: 0.03}
+
+
+# ------------------------------------------------------------------ the noise floor of the held-out pixels
+
+def _exact_floor(variance: np.ndarray, images: np.ndarray, mask: np.ndarray) -> float:
+    return math.sqrt(variance[mask].sum() / np.square(images[mask].astype(np.float64)).sum())
+
+
+def test_the_noise_floor_of_gaussian_noise_on_a_smooth_image_is_its_sigma():
+    rng = np.random.default_rng(1)
+    y, x = np.mgrid[0:64, 0:64]
+    clean = np.broadcast_to(100 + 20 * np.sin(x / 9) * np.cos(y / 11), (19, 64, 64))
+    images = (clean + rng.normal(0, 3.0, clean.shape)).astype(np.float32)
+    alpha, beta = noise_variance_model(images)
+    assert math.sqrt(alpha * 100 + beta) == pytest.approx(3.0, rel=0.05)
+    mask = holdout_mask(images, 0.07, 0)
+    assert heldout_noise_floor(images, mask) == pytest.approx(_exact_floor(np.full(clean.shape, 9.0), images, mask),
+                                                              rel=0.05)
+
+
+def test_the_noise_floor_of_the_30_photon_problem_is_its_poisson_variance(noisy):
+    """Poisson counts: variance = the clean mean, which the problem's own projections give exactly."""
+    problem, truth = noisy
+    clean = np.stack([PROJECTOR.forward(v) for v in truth])
+    clean = clean * (PHOTONS_PEAK / clean.max())
+    for instant in range(2):
+        images = problem.images[instant]
+        mask = holdout_mask(images, 0.07, instant)
+        # ±7 %: the fit sees the few bright pixels of sparse beamlets (measured 0.986 and 1.051 of the exact ν)
+        assert heldout_noise_floor(images, mask) == pytest.approx(_exact_floor(clean[instant], images, mask),
+                                                                  rel=0.07)
+
+
+def test_the_noise_floor_refuses_bad_input():
+    images = np.ones((3, 8, 8), dtype=np.float32)
+    with pytest.raises(ParameterError, match="shape"):
+        heldout_noise_floor(images, np.ones((3, 8, 7), dtype=bool))
+    with pytest.raises(ParameterError, match="one instant"):
+        noise_variance_model(images[0])
+    assert math.isnan(heldout_noise_floor(images, np.zeros(images.shape, dtype=bool)))
+    assert above_noise(0.5, 0.3) == pytest.approx(0.4) and above_noise(0.2, 0.3) == 0.0
+
+
+def test_above_the_noise_the_rule_reads_the_error_less_the_floor(noisy):
+    problem, _ = noisy
+    method = _method("cgls", holdout_above_noise=True, holdout_tolerance=0.2)
+    recon = method.reconstruct(problem)
+    history, info = recon.history, recon.info
+    floors = info["heldout_noise_floor"]
+    assert info["heldout_criterion"] == "heldout_above_noise" and len(floors) == 2
+    for instant, mask in enumerate(_masks(problem, method.params)):
+        assert floors[instant] == pytest.approx(heldout_noise_floor(problem.images[instant], mask))
+        rows = history[history.instant == instant]
+        expected = np.sqrt(np.maximum(rows.heldout_error ** 2 - floors[instant] ** 2, 0))
+        np.testing.assert_allclose(rows.heldout_above_noise, expected, rtol=1e-9)
+    rule = EarlyStopping(method.params.patience, tolerance=0.2)
+    for iteration, error in history.groupby("iteration").heldout_above_noise.mean().items():
+        rule.update(iteration, error)
+    assert rule.best_iteration == info["best_iteration"]

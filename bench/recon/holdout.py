@@ -20,6 +20,15 @@ Noise in the held-out pixels is independent of the fit, so the error falls
 while the iterates gain structure and rises once they fit the noise of the
 kept pixels. Nothing here sees the truth; the same mask and rule serve any
 method that can predict pixels (SART, MART, RLD, a neural field).
+
+The held-out error holds the noise of the held-out pixels, which no
+prediction removes: E² ≈ ν² + R², R the error against the noise-free image.
+:func:`heldout_noise_floor` estimates ν from the images alone, so that a
+method may apply its tolerance to R = :func:`above_noise` (E, ν): strict
+where noise dominates E (few photons), lenient where it does not. An
+option, off by default: measured on CGLS, no tolerance served both `lab`
+and 30 photons with a margin (docs/decisions.md, "Nor does a tolerance on
+the error above the noise floor").
 """
 
 from __future__ import annotations
@@ -27,8 +36,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.ndimage import convolve, uniform_filter
+from scipy.optimize import nnls
 
 from bench.core.errors import ParameterError
+
+# A 3 × 3 filter that cancels a locally linear image and passes white noise with gain ‖·‖ = 6 (Immerkær 1996,
+# *Comput. Vis. Image Underst.* 64 300).
+PIXEL_DIFFERENCE = np.array([[[1, -2, 1], [-2, 4, -2], [1, -2, 1]]], dtype=np.float64)
+NOISE_LEVELS = 16  # brightness classes of the noise fit
 
 
 def holdout_mask(images: np.ndarray, fraction: float = 0.07, seed: int = 0) -> np.ndarray:
@@ -59,6 +75,46 @@ def heldout_error(prediction: np.ndarray, images: np.ndarray, mask: np.ndarray) 
         return math.nan
     diff = math.sqrt(np.square(measured - prediction[mask]).sum())
     return diff / norm if norm > 0 else diff
+
+
+def noise_variance_model(images: np.ndarray) -> tuple[float, float]:
+    """(α, β) of the pixel noise variance α·mean + β (images' units²) of one instant's (views, h, w) stack.
+
+    A Poisson-Gaussian camera model fitted to the images alone (after Foi et al. 2008, *IEEE Trans. Image
+    Process.* 17 1737): the pixels are sorted by their local 3 × 3 mean into :data:`NOISE_LEVELS` classes of
+    equal count; in each, the noise σ is the median |response| of :data:`PIXEL_DIFFERENCE` / (0.6745 · 6);
+    α, β ≥ 0 are the non-negative least-squares line through the classes' (mean, σ²).
+    """
+    if images.ndim != 3:
+        raise ParameterError(f"images must be one instant's (views, h, w) stack, not {images.shape}")
+    stack = images.astype(np.float64)
+    response = convolve(stack, PIXEL_DIFFERENCE, mode="reflect")[:, 1:-1, 1:-1].ravel()
+    mean = uniform_filter(stack, (1, 3, 3), mode="reflect")[:, 1:-1, 1:-1].ravel()
+    classes = np.array_split(np.argsort(mean, kind="stable"), NOISE_LEVELS)
+    level = np.array([mean[c].mean() for c in classes])
+    variance = np.array([(np.median(np.abs(response[c])) / (0.6745 * 6.0)) ** 2 for c in classes])
+    (alpha, beta), _ = nnls(np.stack([np.maximum(level, 0.0), np.ones_like(level)], axis=1), variance)
+    return float(alpha), float(beta)
+
+
+def heldout_noise_floor(images: np.ndarray, mask: np.ndarray) -> float:
+    """ν = √(Σ σ²[mask]) / ‖b[mask]‖: the held-out error (:func:`heldout_error`) that the held-out pixels'
+    noise alone gives, dimensionless, with σ² from :func:`noise_variance_model` at each pixel's local mean.
+    ``images`` and ``mask`` are one instant's (views, h, w); NaN without held-out pixels."""
+    if mask.shape != images.shape:
+        raise ParameterError(f"mask {mask.shape} and images {images.shape} differ in shape")
+    measured = images[mask].astype(np.float64)
+    if measured.size == 0:
+        return math.nan
+    alpha, beta = noise_variance_model(images)
+    mean = uniform_filter(images.astype(np.float64), (1, 3, 3), mode="reflect")[mask]
+    norm = math.sqrt(np.square(measured).sum())
+    return math.sqrt(float(np.sum(alpha * np.maximum(mean, 0.0) + beta))) / norm if norm > 0 else math.nan
+
+
+def above_noise(error: float, noise_floor: float) -> float:
+    """R = √(max(E² − ν², 0)): the part of a held-out error ``error`` above the noise floor ν."""
+    return math.sqrt(max(error * error - noise_floor * noise_floor, 0.0))
 
 
 class EarlyStopping:

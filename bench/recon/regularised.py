@@ -26,8 +26,11 @@ counts from that candidate's start.
 History columns: ``instant``, ``iteration`` (over all candidates; 0 = the
 start of the first), ``wall_s``, ``residual`` (‖b − A·x‖/‖b‖ over all
 pixels, or over ``scored_views``), ``heldout_error`` (:func:`bench.recon.holdout.heldout_error`),
-``weight`` (the candidate, NaN when the method has none). The last iterate
-handed to the monitor is the returned one: the best of the chosen candidate.
+``weight`` (the candidate, NaN when the method has none), ``heldout_above_noise``
+(:func:`bench.recon.holdout.above_noise` of the held-out error and the
+instant's noise floor; NaN unless ``holdout_above_noise``, when it is the
+score the rule reads). The last iterate handed to the monitor is the
+returned one: the best of the chosen candidate.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from bench.core.errors import ParameterError
 from bench.core.plugins import MonitorCallback
 from bench.core.problem import Problem, Reconstruction
 from bench.recon.classical import ClassicalMethod, ClassicalParams, resample
-from bench.recon.holdout import EarlyStopping, heldout_error
+from bench.recon.holdout import EarlyStopping, above_noise, heldout_error, heldout_noise_floor
 from bench.recon.projector import ShiftAddProjector
 
 
@@ -56,6 +59,10 @@ class HeldOutParams(ClassicalParams):
     weight_tolerance: float = 0.0
     """Relative held-out error within which a candidate weight listed earlier (weaker) counts as good as the
     best and is preferred (0: the lowest error wins; methods without weights ignore it)."""
+
+    holdout_above_noise: bool = False
+    """Apply ``holdout_tolerance`` (and ``weight_tolerance``) to the held-out error above the images' noise
+    floor, √(E² − ν²) (:func:`bench.recon.holdout.heldout_noise_floor`), rather than to E itself."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -75,19 +82,23 @@ class Solver(Protocol):
 class _Track:
     """One instant's run of one candidate: its solver and the images and held-out mask it is scored on."""
 
-    def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None) -> None:
+    def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None, above_noise: bool) -> None:
         views = getattr(solver, "scored_views", None)
         if views is not None:
             images = images[views]
             mask = None if mask is None else mask[views]
         self.solver, self.images, self.mask = solver, images, mask
         self.norm = math.sqrt(np.square(images, dtype=np.float64).sum())
+        # The noise floor of the held-out pixels of the views scored (all, or OSEM's first subset).
+        self.noise_floor = heldout_noise_floor(images, mask) if above_noise and mask is not None else None
 
     def score(self) -> dict[str, float]:
         projection = self.solver.projection()
         error = heldout_error(projection, self.images, self.mask) if self.mask is not None else math.nan
         diff = math.sqrt(np.square(self.images - projection, dtype=np.float64).sum())
-        return {"residual": diff / self.norm if self.norm > 0 else diff, "heldout_error": error}
+        excess = above_noise(error, self.noise_floor) if self.noise_floor is not None else math.nan
+        return {"residual": diff / self.norm if self.norm > 0 else diff, "heldout_error": error,
+                "heldout_above_noise": excess}
 
 
 def _weakest_within(results: list[tuple[float, list[np.ndarray], float | None, int]], tolerance: float
@@ -119,6 +130,7 @@ class HeldOutMethod(ClassicalMethod):
         projector = self.projector(problem)
         images, masks = self.fitting_data(problem, projector)
         candidates = self.candidates()
+        criterion = "heldout_above_noise" if p.holdout_above_noise else "heldout_error"
         rows: list[dict[str, Any]] = []
         total = p.iterations * len(candidates)
 
@@ -130,13 +142,13 @@ class HeldOutMethod(ClassicalMethod):
         for candidate in candidates:
             tic = time.perf_counter()
             tracks = [_Track(self.solver(projector, b, None if m is None else (~m).astype(np.float32), candidate),
-                             b, m) for b, m in zip(images, masks)]
+                             b, m, p.holdout_above_noise) for b, m in zip(images, masks)]
             stopping = EarlyStopping(p.patience, tolerance=p.holdout_tolerance)
             best: list[np.ndarray] = []
             local = 0
             while True:
                 scores = [t.score() for t in tracks]
-                mean_error = float(np.mean([s["heldout_error"] for s in scores]))
+                mean_error = float(np.mean([s[criterion] for s in scores]))
                 if masks[0] is None or stopping.update(local, mean_error):
                     best = [t.solver.volume.copy() for t in tracks]
                     stopping.best_iteration = local
@@ -174,7 +186,7 @@ class HeldOutMethod(ClassicalMethod):
         return Reconstruction(
             volumes=output,
             history=pd.DataFrame(rows, columns=["instant", "iteration", "wall_s", "residual", "heldout_error",
-                                                "weight"]),
+                                                "weight", "heldout_above_noise"]),
             iterations=iteration - 1,
             device="cpu",
             info={
@@ -185,6 +197,8 @@ class HeldOutMethod(ClassicalMethod):
                 "weight": chosen,
                 "best_iteration": best_iteration,
                 "heldout_error": error,
+                "heldout_criterion": criterion,
+                "heldout_noise_floor": [t.noise_floor for t in tracks] if p.holdout_above_noise else None,
                 "weights_tried": [c for _, _, c, _ in results],
             },
         )
