@@ -82,7 +82,8 @@ class Solver(Protocol):
 class _Track:
     """One instant's run of one candidate: its solver and the images and held-out mask it is scored on."""
 
-    def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None, above_noise: bool) -> None:
+    def __init__(self, solver: Solver, images: np.ndarray, mask: np.ndarray | None, with_noise_floor: bool
+                 ) -> None:
         views = getattr(solver, "scored_views", None)
         if views is not None:
             images = images[views]
@@ -90,7 +91,7 @@ class _Track:
         self.solver, self.images, self.mask = solver, images, mask
         self.norm = math.sqrt(np.square(images, dtype=np.float64).sum())
         # The noise floor of the held-out pixels of the views scored (all, or OSEM's first subset).
-        self.noise_floor = heldout_noise_floor(images, mask) if above_noise and mask is not None else None
+        self.noise_floor = heldout_noise_floor(images, mask) if with_noise_floor and mask is not None else None
 
     def score(self) -> dict[str, float]:
         projection = self.solver.projection()
