@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import ndimage
 
 from bench.core.errors import ParameterError
 from bench.core.motion import check_displacement
@@ -60,6 +61,25 @@ def test_warp_back_and_forward_undo_a_uniform_displacement(d, tolerance):
     inner = (slice(1, -1), slice(2, -2), slice(2, -2))  # where X ± d stays inside the box
     assert np.abs(warp_back(later, field, GRID) - earlier)[inner].max() < tolerance
     assert np.abs(warp_forward(earlier, field, GRID, 0) - later)[inner].max() < tolerance
+
+
+def test_the_warps_in_z_blocks_equal_the_whole_grid_formula():
+    """GRID's 20 slices make two blocks (16 + 4); a field varying in z crosses the block boundary."""
+    assert GRID.z_blocks() == [slice(0, 16), slice(16, 20)]
+    points = GRID.points_um()
+    field = np.zeros((*GRID.shape, 3), np.float32)
+    field[..., 0] = 40.0 * np.cos(points[..., 2] / 300.0)
+    field[..., 2] = 30.0 * np.sin(points[..., 0] / 400.0)
+    volume = _blob(GRID, (100.0, 0.0, 50.0))
+    index = GRID.voxel_coordinates(points + field)
+    whole = ndimage.map_coordinates(volume, index, order=1, mode="nearest")
+    np.testing.assert_allclose(warp_back(volume, field, GRID), whole, atol=1e-6)
+    source = points - field
+    for _ in range(2):
+        source = points - np.stack([ndimage.map_coordinates(field[..., c], GRID.voxel_coordinates(source), order=1,
+                                                            mode="nearest") for c in range(3)], axis=-1)
+    whole = ndimage.map_coordinates(volume, GRID.voxel_coordinates(source), order=1, mode="nearest")
+    np.testing.assert_allclose(warp_forward(volume, field, GRID, 2), whole, atol=1e-6)
 
 
 def test_the_inverse_iterations_correct_the_backward_map_of_a_stretch():

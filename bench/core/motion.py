@@ -58,5 +58,8 @@ def sample_displacement(field: np.ndarray, grid: EvalGrid, points_um: np.ndarray
 def resample_displacement(field: np.ndarray, grid: EvalGrid) -> np.ndarray:
     """One pair's field (nz, ny, nx, 3) over ``grid``'s box, sampled at ``grid``'s voxel centres:
     (gz, gy, gx, 3) float32 µm."""
-    points = grid.points_um().reshape(-1, 3)
-    return sample_displacement(field, grid, points).reshape(*grid.shape, 3).astype(np.float32)
+    out = np.empty((*grid.shape, 3), dtype=np.float32)
+    for block in grid.z_blocks():  # block by block: the points of a paper-size grid alone are 2.6 GB
+        points = grid.points_um(block)
+        out[block] = sample_displacement(field, grid, points.reshape(-1, 3)).reshape(points.shape)
+    return out

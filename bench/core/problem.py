@@ -55,10 +55,16 @@ class EvalGrid:
         """Voxel pitch (dx, dy, dz) in µm."""
         return tuple((hi - lo) / n for (lo, hi), n in zip(self.bounds_um, self.shape[::-1]))
 
-    def points_um(self) -> np.ndarray:
-        """All voxel centres as an array (nz, ny, nx, 3) of (x, y, z) in µm."""
-        z, y, x = np.meshgrid(self.axis_um("z"), self.axis_um("y"), self.axis_um("x"), indexing="ij")
+    def points_um(self, z_slices: slice = slice(None)) -> np.ndarray:
+        """The voxel centres of the z slices ``z_slices`` (all by default) as an array (nz', ny, nx, 3) of
+        (x, y, z) in µm."""
+        z, y, x = np.meshgrid(self.axis_um("z")[z_slices], self.axis_um("y"), self.axis_um("x"), indexing="ij")
         return np.stack([x, y, z], axis=-1)
+
+    def z_blocks(self, slices: int = 16) -> list[slice]:
+        """The z axis in consecutive blocks of at most ``slices`` slices: a whole-grid computation done block by
+        block holds one block's points (at 532 × 454 × 454, 16 slices: 79 MB of float64 points, not 2.6 GB)."""
+        return [slice(k, min(k + slices, self.shape[0])) for k in range(0, self.shape[0], slices)]
 
 
 @dataclass(frozen=True)

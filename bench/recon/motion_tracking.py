@@ -104,19 +104,26 @@ def _sample(volume: np.ndarray, grid: EvalGrid, points_um: np.ndarray) -> np.nda
 
 def warp_back(later: np.ndarray, field: np.ndarray, grid: EvalGrid) -> np.ndarray:
     """Instant i + 1's volume carried back onto instant i: E(X) = E_{i+1}(X + d(X)); ``field`` (nz, ny, nx, 3)
-    µm on ``grid``, Eulerian at t_i."""
-    return _sample(later, grid, grid.points_um() + field)
+    µm on ``grid``, Eulerian at t_i. Computed in z blocks (:meth:`EvalGrid.z_blocks`), so that the sample
+    points never exist for the whole grid at once."""
+    out = np.empty(grid.shape, dtype=np.float32)
+    for block in grid.z_blocks():
+        out[block] = _sample(later, grid, grid.points_um(block) + field[block])
+    return out
 
 
 def warp_forward(earlier: np.ndarray, field: np.ndarray, grid: EvalGrid, inverse_iterations: int) -> np.ndarray:
     """Instant i's volume carried onto instant i + 1: E(X) = E_i(Y), Y = X − d(Y) after ``inverse_iterations``
-    fixed-point steps from Y = X − d(X)."""
-    points = grid.points_um()
-    source = points - field
-    for _ in range(inverse_iterations):
-        source = points - np.stack([_sample(np.ascontiguousarray(field[..., c]), grid, source) for c in range(3)],
-                                   axis=-1)
-    return _sample(earlier, grid, source)
+    fixed-point steps from Y = X − d(X); in z blocks, as :func:`warp_back`."""
+    components = [np.ascontiguousarray(field[..., c]) for c in range(3)]
+    out = np.empty(grid.shape, dtype=np.float32)
+    for block in grid.z_blocks():
+        points = grid.points_um(block)
+        source = points - field[block]
+        for _ in range(inverse_iterations):
+            source = points - np.stack([_sample(c, grid, source) for c in components], axis=-1)
+        out[block] = _sample(earlier, grid, source)
+    return out
 
 
 def combined_starts(volumes: list[np.ndarray], fields: list[np.ndarray], grid: EvalGrid,
