@@ -26,24 +26,25 @@ import numpy as np
 
 from bench.core import threads
 from bench.core.registry import default_registry
-from bench.recon.holdout import heldout_noise_floor, holdout_mask
+from bench.recon.holdout import heldout_noise_floor
 from bench.run.plan import PROBLEM_PROFILES
 from bench.run.repetition import reseeded
 from bench.simulation.presets import with_preset
 from bench.store.datasets import ensure_dataset
 from bench.store.loading import load_problem
 
+
 def relative(noise_sq_sum: float, images: np.ndarray, mask: np.ndarray) -> float:
     """√(Σ noise²) / ‖b[mask]‖."""
     return math.sqrt(noise_sq_sum / np.square(images[mask].astype(np.float64)).sum())
 
 
-def masks(problem, params) -> list[np.ndarray]:
-    """The held-out pixels the method draws for every instant (seed + instant)."""
-    return [holdout_mask(b, params.holdout_fraction, params.holdout_seed + i) for i, b in enumerate(problem.images)]
+def masks(problem, method) -> list[np.ndarray]:
+    """The held-out pixels ``method`` draws for every instant (its own rule, ``ClassicalMethod.fitting_data``)."""
+    return method.fitting_data(problem, method.projector(problem))[1]
 
 
-def dataset_case(dataset: str, imaging: str, data: Path, params) -> tuple[object, list[float]]:
+def dataset_case(dataset: str, imaging: str, data: Path, method) -> tuple[object, list[float]]:
     """The quick problem of repetition 0 and each instant's exact ν, from two noise realisations."""
     plugin = default_registry().get("datasets", dataset)
     base = with_preset(plugin, {}, imaging)
@@ -53,11 +54,11 @@ def dataset_case(dataset: str, imaging: str, data: Path, params) -> tuple[object
         path = ensure_dataset(dataset, root=data, overrides=overrides, profile="quick", progress=False)
         problems.append(load_problem(path, binning=PROBLEM_PROFILES["quick"]["binning"]))
     floors = [relative(np.square(b0.astype(np.float64) - b1).sum(where=m) / 2, b0, m)
-              for b0, b1, m in zip(problems[0].images, problems[1].images, masks(problems[0], params))]
+              for b0, b1, m in zip(problems[0].images, problems[1].images, masks(problems[0], method))]
     return problems[0], floors
 
 
-def test_case(params) -> tuple[object, list[float]]:
+def test_case(method) -> tuple[object, list[float]]:
     """The 30-photon problem of tests/test_regularised.py and each instant's exact ν (Poisson: variance =
     clean mean)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -67,7 +68,7 @@ def test_case(params) -> tuple[object, list[float]]:
     clean = np.stack([t.PROJECTOR.forward(v) for v in truth])
     clean = clean * (t.PHOTONS_PEAK / clean.max())
     return problem, [relative(float(c[m].sum()), b, m) for c, b, m in zip(clean, problem.images,
-                                                                           masks(problem, params))]
+                                                                           masks(problem, method))]
 
 
 def main() -> None:
@@ -84,12 +85,12 @@ def main() -> None:
     overrides = {"patience": args.iterations, "iterations": args.iterations}
     if args.test_problem:
         overrides["nz"] = 15  # tests/test_regularised.py: NZ
-    params = cls.make_params("quick", overrides)
-    problem, exact = test_case(params) if args.test_problem else dataset_case(args.dataset, args.imaging,
-                                                                               args.data, params)
-    history = cls(params).reconstruct(problem).history
+    method = cls(cls.make_params("quick", overrides))
+    problem, exact = test_case(method) if args.test_problem else dataset_case(args.dataset, args.imaging,
+                                                                               args.data, method)
+    history = method.reconstruct(problem).history
     errors = history.pivot_table(index="iteration", columns="instant", values="heldout_error")
-    estimated = [heldout_noise_floor(b, m) for b, m in zip(problem.images, masks(problem, params))]
+    estimated = [heldout_noise_floor(b, m) for b, m in zip(problem.images, masks(problem, method))]
     print(f"{args.method}, {'test problem' if args.test_problem else f'{args.dataset} {args.imaging}'}; ν per "
           f"instant: exact {np.round(exact, 4).tolist()}, estimated {np.round(estimated, 4).tolist()}")
     e = errors.to_numpy()

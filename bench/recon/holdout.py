@@ -88,8 +88,17 @@ def noise_variance_model(images: np.ndarray) -> tuple[float, float]:
     if images.ndim != 3:
         raise ParameterError(f"images must be one instant's (views, h, w) stack, not {images.shape}")
     stack = images.astype(np.float64)
+    return _fitted_model(stack, _local_mean(stack))
+
+
+def _local_mean(stack: np.ndarray) -> np.ndarray:
+    """Each pixel's 3 × 3 mean within its view."""
+    return uniform_filter(stack, (1, 3, 3), mode="reflect")
+
+
+def _fitted_model(stack: np.ndarray, local_mean: np.ndarray) -> tuple[float, float]:
     response = convolve(stack, PIXEL_DIFFERENCE, mode="reflect")[:, 1:-1, 1:-1].ravel()
-    mean = uniform_filter(stack, (1, 3, 3), mode="reflect")[:, 1:-1, 1:-1].ravel()
+    mean = local_mean[:, 1:-1, 1:-1].ravel()
     classes = np.array_split(np.argsort(mean, kind="stable"), NOISE_LEVELS)
     level = np.array([mean[c].mean() for c in classes])
     variance = np.array([(np.median(np.abs(response[c])) / (0.6745 * 6.0)) ** 2 for c in classes])
@@ -103,13 +112,16 @@ def heldout_noise_floor(images: np.ndarray, mask: np.ndarray) -> float:
     ``images`` and ``mask`` are one instant's (views, h, w); NaN without held-out pixels."""
     if mask.shape != images.shape:
         raise ParameterError(f"mask {mask.shape} and images {images.shape} differ in shape")
-    measured = images[mask].astype(np.float64)
-    if measured.size == 0:
-        return math.nan
-    alpha, beta = noise_variance_model(images)
-    mean = uniform_filter(images.astype(np.float64), (1, 3, 3), mode="reflect")[mask]
+    if images.ndim != 3:
+        raise ParameterError(f"images must be one instant's (views, h, w) stack, not {images.shape}")
+    stack = images.astype(np.float64)
+    measured = stack[mask]
     norm = math.sqrt(np.square(measured).sum())
-    return math.sqrt(float(np.sum(alpha * np.maximum(mean, 0.0) + beta))) / norm if norm > 0 else math.nan
+    if measured.size == 0 or norm == 0:
+        return math.nan
+    local_mean = _local_mean(stack)
+    alpha, beta = _fitted_model(stack, local_mean)
+    return math.sqrt(float(np.sum(alpha * np.maximum(local_mean[mask], 0.0) + beta))) / norm
 
 
 def above_noise(error: float, noise_floor: float) -> float:
