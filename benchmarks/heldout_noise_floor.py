@@ -5,6 +5,8 @@ Behind docs/decisions.md, "Nor does a tolerance on the error above the noise flo
     python benchmarks/heldout_noise_floor.py --method cgls --dataset poiseuille --imaging lab
     python benchmarks/heldout_noise_floor.py --method cgls --test-problem
 
+and behind "Held-out pixels, not the discrepancy principle" (the D columns).
+
 The held-out error is E² ≈ ν² + R²: ν the relative noise of the held-out pixels, R the error of the
 prediction against the noise-free image. ν comes from two noise realisations of one quick dataset (the
 camera seeds of repetitions 0 and 1, the calibration kept: ‖b₀ − b₁‖/√2 over the held-out pixels, relative
@@ -12,7 +14,9 @@ to ‖b₀‖ there) and from the images alone (:func:`bench.recon.holdout.heldo
 Poisson-Gaussian fit). ``--test-problem`` takes the unit tests' 30-photon Poisson problem
 (tests/test_regularised.py) instead, whose clean images give ν exactly. Prints, per iteration, E averaged
 over the instants and R = √(E² − ν²) averaged over them, for the exact ν (two realisations, clean images)
-and the estimated one.
+and the estimated one; and D, the kept pixels' residual over their own noise floor (the same ν over the
+pixels the method fits), averaged over the instants: the discrepancy principle stops at the first D ≤ τ,
+τ ≳ 1.
 """
 
 from __future__ import annotations
@@ -44,8 +48,8 @@ def masks(problem, method) -> list[np.ndarray]:
     return method.fitting_data(problem, method.projector(problem))[1]
 
 
-def dataset_case(dataset: str, imaging: str, data: Path, method) -> tuple[object, list[float]]:
-    """The quick problem of repetition 0 and each instant's exact ν, from two noise realisations."""
+def dataset_case(dataset: str, imaging: str, data: Path, method) -> tuple[object, list[np.ndarray]]:
+    """The quick problem of repetition 0 and each instant's noise² per pixel, from two noise realisations."""
     plugin = default_registry().get("datasets", dataset)
     base = with_preset(plugin, {}, imaging)
     problems = []
@@ -53,22 +57,29 @@ def dataset_case(dataset: str, imaging: str, data: Path, method) -> tuple[object
         overrides = {**base, **reseeded(plugin.make_params("quick", base), ("seed",), repeat)}
         path = ensure_dataset(dataset, root=data, overrides=overrides, profile="quick", progress=False)
         problems.append(load_problem(path, binning=PROBLEM_PROFILES["quick"]["binning"]))
-    floors = [relative(np.square(b0.astype(np.float64) - b1).sum(where=m) / 2, b0, m)
-              for b0, b1, m in zip(problems[0].images, problems[1].images, masks(problems[0], method))]
-    return problems[0], floors
+    return problems[0], [np.square(b0.astype(np.float64) - b1) / 2
+                         for b0, b1 in zip(problems[0].images, problems[1].images)]
 
 
-def test_case(method) -> tuple[object, list[float]]:
-    """The 30-photon problem of tests/test_regularised.py and each instant's exact ν (Poisson: variance =
-    clean mean)."""
+def test_case() -> tuple[object, list[np.ndarray]]:
+    """The 30-photon problem of tests/test_regularised.py and each instant's noise variance per pixel
+    (Poisson: the clean mean)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     import test_regularised as t
 
     problem, truth = t._noisy_problem()
     clean = np.stack([t.PROJECTOR.forward(v) for v in truth])
-    clean = clean * (t.PHOTONS_PEAK / clean.max())
-    return problem, [relative(float(c[m].sum()), b, m) for c, b, m in zip(clean, problem.images,
-                                                                           masks(problem, method))]
+    return problem, list(clean * (t.PHOTONS_PEAK / clean.max()))
+
+
+def kept_residual(history, problem, held: list[np.ndarray]) -> np.ndarray:
+    """(iterations, instants) ‖(b − A·x)_kept‖ / ‖b_kept‖, from the history's residual over all pixels and
+    its held-out error: ‖r‖² = ‖r_kept‖² + ‖r_held‖²."""
+    residual = history.pivot_table(index="iteration", columns="instant", values="residual").to_numpy()
+    error = history.pivot_table(index="iteration", columns="instant", values="heldout_error").to_numpy()
+    b2 = np.array([np.square(b.astype(np.float64)).sum() for b in problem.images])
+    held2 = np.array([np.square(b.astype(np.float64))[m].sum() for b, m in zip(problem.images, held)])
+    return np.sqrt(np.maximum(residual**2 * b2 - error**2 * held2, 0.0) / (b2 - held2))
 
 
 def main() -> None:
@@ -86,21 +97,28 @@ def main() -> None:
     if args.test_problem:
         overrides["nz"] = 15  # tests/test_regularised.py: NZ
     method = cls(cls.make_params("quick", overrides))
-    problem, exact = test_case(method) if args.test_problem else dataset_case(args.dataset, args.imaging,
-                                                                               args.data, method)
+    problem, noise = test_case() if args.test_problem else dataset_case(args.dataset, args.imaging, args.data,
+                                                                        method)
+    held = masks(problem, method)
+    floors = {"exact": ([relative(n[m].sum(), b, m) for n, b, m in zip(noise, problem.images, held)],
+                        [relative(n[~m].sum(), b, ~m) for n, b, m in zip(noise, problem.images, held)]),
+              "estimated": ([heldout_noise_floor(b, m) for b, m in zip(problem.images, held)],
+                            [heldout_noise_floor(b, ~m) for b, m in zip(problem.images, held)])}
     history = method.reconstruct(problem).history
-    errors = history.pivot_table(index="iteration", columns="instant", values="heldout_error")
-    estimated = [heldout_noise_floor(b, m) for b, m in zip(problem.images, masks(problem, method))]
+    e = history.pivot_table(index="iteration", columns="instant", values="heldout_error")
+    kept = kept_residual(history, problem, held)
     print(f"{args.method}, {'test problem' if args.test_problem else f'{args.dataset} {args.imaging}'}; ν per "
-          f"instant: exact {np.round(exact, 4).tolist()}, estimated {np.round(estimated, 4).tolist()}")
-    e = errors.to_numpy()
-    r = {name: np.sqrt(np.maximum(e**2 - np.square(floors), 0.0)).mean(axis=1)
-         for name, floors in (("exact", exact), ("estimated", estimated))}
-    print(f"{'iteration':>9} {'E':>7} {'R exact':>8} {'/ min':>6} {'R est.':>8} {'/ min':>6}")
-    for n, k in enumerate(errors.index):
-        print(f"{k:>9} {e[n].mean():7.4f} {r['exact'][n]:8.4f} {r['exact'][n] / r['exact'].min():6.3f} "
-              f"{r['estimated'][n]:8.4f} {r['estimated'][n] / r['estimated'].min():6.3f}")
-
+          f"instant: exact {np.round(floors['exact'][0], 4).tolist()}, "
+          f"estimated {np.round(floors['estimated'][0], 4).tolist()}")
+    r = {name: np.sqrt(np.maximum(e.to_numpy()**2 - np.square(held_floor), 0.0)).mean(axis=1)
+         for name, (held_floor, _) in floors.items()}
+    d = {name: (kept / np.array(kept_floor)).mean(axis=1) for name, (_, kept_floor) in floors.items()}
+    print(f"{'iteration':>9} {'E':>7} {'R exact':>8} {'/ min':>6} {'R est.':>8} {'/ min':>6} {'D exact':>8} "
+          f"{'D est.':>7}")
+    for n, k in enumerate(e.index):
+        print(f"{k:>9} {e.to_numpy()[n].mean():7.4f} {r['exact'][n]:8.4f} {r['exact'][n] / r['exact'].min():6.3f} "
+              f"{r['estimated'][n]:8.4f} {r['estimated'][n] / r['estimated'].min():6.3f} {d['exact'][n]:8.3f} "
+              f"{d['estimated'][n]:7.3f}")
 
 if __name__ == "__main__":
     main()

@@ -1,6 +1,6 @@
 """Choices without the truth: held-out pixels pick the iteration count and the weights of a method.
 
-The rule (cross-validation on pixels; e.g. Bakushinskii's discrepancy
+The rule (cross-validation on pixels; Morozov's discrepancy
 principle needs the noise level, this does not):
 
 1. :func:`holdout_mask` holds out a random ``fraction`` of every view's
