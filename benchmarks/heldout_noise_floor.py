@@ -44,8 +44,13 @@ def relative(noise_sq_sum: float, images: np.ndarray, mask: np.ndarray) -> float
 
 
 def masks(problem, method) -> list[np.ndarray]:
-    """The held-out pixels ``method`` draws for every instant (its own rule, ``ClassicalMethod.fitting_data``)."""
-    return method.fitting_data(problem, method.projector(problem))[1]
+    """The held-out pixels ``method`` draws for every instant (its own rule, ``ClassicalMethod.fitting_data``);
+    refuses a method that fits prepared images (MART's), whose noise is not the recorded pixels'."""
+    images, held = method.fitting_data(problem, method.projector(problem))
+    if not all(np.array_equal(b, raw) for b, raw in zip(images, problem.images)):
+        raise SystemExit(f"{method.name} fits prepared images, not the recorded ones: their noise floor is not "
+                         "the one this script estimates; use a method that fits the images as recorded")
+    return held
 
 
 def dataset_case(dataset: str, imaging: str, data: Path, method) -> tuple[object, list[np.ndarray]]:
@@ -91,6 +96,9 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=40)
     parser.add_argument("--test-problem", action="store_true", help="the unit tests' 30-photon problem")
     args = parser.parse_args()
+    if args.method == "osem":  # its history's residual covers the first subset's views only (methods/osem.py)
+        parser.error("--method osem: its residual covers one subset of views, so D cannot be formed; "
+                     "use cgls, tv, sirt, sart or rld")
     threads.apply()
     cls = default_registry().get("methods", args.method)
     overrides = {"patience": args.iterations, "iterations": args.iterations}
